@@ -1,0 +1,69 @@
+"""In-process simulated driver: the plant model behind the driver interface, in lockstep.
+
+Every ``read`` is one SYNC: the plant advances one period with the command that was active,
+the command written after the previous sample becomes active (a synchronous RPDO is applied
+on the next SYNC, CiA 301), and the sensors are sampled.  Values cross
+:mod:`drivers.wire` exactly as they do on the CAN bus, so this driver and the HIL plant
+simulator give the controller the same numbers.
+
+The valve obeys its mode: only ACTIVE passes the written command to the spool; HOLD and
+DISABLED command the hold setpoint (0 V, spool centred).
+"""
+
+from __future__ import annotations
+
+from drivers import wire
+from drivers.base import Driver, Sample, Valid, ValveMode
+from plant_sim.model import TablePlant
+from plant_sim.params import PlantParams, load_plant_params
+
+
+class InProcessDriver(Driver):
+    """Lockstep driver around :class:`plant_sim.model.TablePlant`."""
+
+    paces_loop = True
+    lockstep = True
+
+    def __init__(self, rate_hz: float = 1000.0, specimen_mass_kg: float = 0.0, seed: int = 0,
+                 params: PlantParams | None = None, hold_setpoint_v: float = 0.0):
+        super().__init__(rate_hz)
+        self.params = params or load_plant_params()
+        self.plant = TablePlant(self.params, specimen_mass_kg, control_rate_hz=rate_hz, seed=seed)
+        self.hold_setpoint_v = hold_setpoint_v
+        self._pending_v = 0.0
+        self._active_v = 0.0
+        self._first = True
+        self._seq = 0
+
+    def _open(self) -> None:
+        self.plant.reset()
+        self._pending_v = self._active_v = 0.0
+        self._first = True
+        self._seq = 0
+
+    def _close(self) -> None:
+        pass
+
+    def _spool_command(self) -> float:
+        if self.mode is ValveMode.ACTIVE:
+            return self._pending_v
+        return wire.roundtrip_valve(self.hold_setpoint_v)
+
+    def _read(self, timeout_s: float | None) -> Sample:
+        if not self._first:
+            self.plant.advance(self._active_v)
+        self._first = False
+        self._active_v = self._spool_command()
+        d, a, p = wire.roundtrip_sample(*self.plant.sample())
+        s = Sample(self.plant.t_s, d, a, p, Valid.ALL, self._seq)
+        self._seq += 1
+        return s
+
+    def _write(self, valve_cmd_v: float) -> None:
+        self._pending_v = wire.roundtrip_valve(valve_cmd_v)
+
+    def _set_mode(self, mode: ValveMode) -> None:
+        pass
+
+    def _health(self) -> dict:
+        return {"t_s": self.plant.t_s, "backend": "sim"}

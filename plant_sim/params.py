@@ -1,0 +1,170 @@
+"""Plant parameters: Table 1 of Tsai et al. (2018) with the ERRATA reading, plus chosen values.
+
+The numbers live in ``params.toml`` beside this module, each with its source and the reason it
+was chosen.  :func:`load_plant_params` validates the file into frozen dataclasses and rejects
+unknown keys, missing keys and non-positive values with an error that names the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+DEFAULT_PARAMS_PATH = Path(__file__).with_name("params.toml")
+
+
+class ParamsError(ValueError):
+    """A plant parameter file is unreadable, incomplete or holds an invalid value."""
+
+
+@dataclass(frozen=True, slots=True)
+class Hydraulics:
+    piston_area_m2: float
+    chamber_volume_m3: float
+    bulk_modulus_pa: float
+    leakage_m3_s_pa: float
+    null_flow_pressure_m3_s_pa: float
+    supply_pressure_pa: float
+
+
+@dataclass(frozen=True, slots=True)
+class Valve:
+    flow_gain_m3_s_v: float
+    natural_freq_rad_s: float
+    damping_ratio: float
+    delay_s: float
+    spool_limit_v: float
+
+
+@dataclass(frozen=True, slots=True)
+class Table:
+    mass_kg: float
+    centring_stiffness_n_m: float
+    stroke_m: float
+    velocity_limit_m_s: float
+    force_limit_n: float
+
+
+@dataclass(frozen=True, slots=True)
+class Specimen:
+    natural_freq_hz: float
+    damping_ratio: float
+    reference_mass_kg: float
+
+
+@dataclass(frozen=True, slots=True)
+class Sensors:
+    adc_bits: int
+    full_scale_v: float
+    lvdt_range_m: float
+    accel_range_m_s2: float
+    dp_range_pa: float
+    lvdt_noise_m: float
+    accel_noise_m_s2: float
+    dp_noise_pa: float
+
+
+@dataclass(frozen=True, slots=True)
+class Simulation:
+    substeps: int
+
+
+@dataclass(frozen=True, slots=True)
+class PlantParams:
+    hydraulics: Hydraulics
+    valve: Valve
+    table: Table
+    specimen: Specimen
+    sensors: Sensors
+    simulation: Simulation
+
+    # Derived quantities used by tests, the feasibility check and the controllers' nominal models.
+    @property
+    def velocity_gain_m_s_v(self) -> float:
+        """No-load table velocity per volt of valve command, k_q / A_p."""
+        return self.valve.flow_gain_m3_s_v / self.hydraulics.piston_area_m2
+
+    def oil_column_freq_hz(self, moving_mass_kg: float) -> float:
+        """Oil-column frequency sqrt(4 beta A_p^2 / (V_a m)) for a rigid moving mass (Eq. 4 + Eq. 6)."""
+        h = self.hydraulics
+        return math.sqrt(4.0 * h.bulk_modulus_pa * h.piston_area_m2**2
+                         / (h.chamber_volume_m3 * moving_mass_kg)) / (2.0 * math.pi)
+
+    def with_changes(self, **sections: Mapping[str, Any]) -> "PlantParams":
+        """Copy with some fields replaced, e.g. ``with_changes(valve={"delay_s": 0.0})``."""
+        out = {}
+        for f in fields(self):
+            sec = getattr(self, f.name)
+            out[f.name] = dataclasses.replace(sec, **sections.get(f.name, {}))
+        return PlantParams(**out)
+
+
+_SECTIONS = {f.name: f.type for f in fields(PlantParams)}
+_SECTION_TYPES = {"hydraulics": Hydraulics, "valve": Valve, "table": Table,
+                  "specimen": Specimen, "sensors": Sensors, "simulation": Simulation}
+# Values that may be zero (a noise-free or delay-free study is legitimate); all others must be > 0.
+_MAY_BE_ZERO = {"lvdt_noise_m", "accel_noise_m_s2", "dp_noise_pa", "delay_s", "leakage_m3_s_pa",
+                "null_flow_pressure_m3_s_pa", "centring_stiffness_n_m", "damping_ratio"}
+
+
+def _entry_value(where: str, entry: Any) -> Any:
+    if isinstance(entry, Mapping):
+        unknown = set(entry) - {"value", "unit", "source", "why"}
+        if unknown:
+            raise ParamsError(f"{where}: unknown field(s) {sorted(unknown)}")
+        if "value" not in entry:
+            raise ParamsError(f"{where}: missing 'value'")
+        return entry["value"]
+    return entry
+
+
+def parse_plant_params(data: Mapping[str, Any], origin: str = "<dict>") -> PlantParams:
+    """Validate a parsed TOML mapping into :class:`PlantParams`."""
+    unknown = set(data) - set(_SECTION_TYPES)
+    if unknown:
+        raise ParamsError(f"{origin}: unknown section(s) {sorted(unknown)}")
+    built = {}
+    for name, cls in _SECTION_TYPES.items():
+        sec = data.get(name)
+        if not isinstance(sec, Mapping):
+            raise ParamsError(f"{origin}: missing section [{name}]")
+        expected = {f.name: f for f in fields(cls)}
+        extra = set(sec) - set(expected)
+        if extra:
+            raise ParamsError(f"{origin}: [{name}] unknown key(s) {sorted(extra)}")
+        kwargs = {}
+        for key, f in expected.items():
+            where = f"{origin}: {name}.{key}"
+            if key not in sec:
+                raise ParamsError(f"{where} is missing")
+            v = _entry_value(where, sec[key])
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ParamsError(f"{where} must be a number, got {type(v).__name__}")
+            if f.type in ("int", int):
+                if int(v) != v:
+                    raise ParamsError(f"{where} must be an integer, got {v}")
+                v = int(v)
+            else:
+                v = float(v)
+            if not math.isfinite(v) or v < 0 or (v == 0 and key not in _MAY_BE_ZERO):
+                raise ParamsError(f"{where} must be a finite positive number, got {v}")
+            kwargs[key] = v
+        built[name] = cls(**kwargs)
+    return PlantParams(**built)
+
+
+def load_plant_params(path: str | Path | None = None) -> PlantParams:
+    """Load and validate a plant parameter file (default: the shipped ``params.toml``)."""
+    p = Path(path) if path is not None else DEFAULT_PARAMS_PATH
+    try:
+        with open(p, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise ParamsError(f"{p}: cannot read plant parameters ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParamsError(f"{p}: not valid TOML ({exc})") from None
+    return parse_plant_params(data, origin=str(p))
