@@ -50,11 +50,14 @@ class InProcessDriver(Driver):
         return wire.roundtrip_valve(self.hold_setpoint_v)
 
     def _read(self, timeout_s: float | None) -> Sample:
-        if not self._first:
-            self.plant.advance(self._active_v)
-        self._first = False
+        if self._first:
+            self._first = False
+            raw = self.plant.sample()
+        else:
+            raw = self.plant.advance_and_sample(self._active_v)
+        # The RPDO written after the previous sample takes effect from this SYNC on.
         self._active_v = self._spool_command()
-        d, a, p = wire.roundtrip_sample(*self.plant.sample())
+        d, a, p = wire.roundtrip_sample(*raw)
         s = Sample(self.plant.t_s, d, a, p, Valid.ALL, self._seq)
         self._seq += 1
         return s

@@ -80,9 +80,16 @@ def decode_valve(count: int) -> float:
 
 
 def roundtrip_sample(disp_m: float, acc_m_s2: float, dp_pa: float) -> tuple[float, float, float]:
-    """What the controller reads after the sensor values crossed the wire."""
-    return (decode_disp(encode_disp(disp_m)), decode_acc(encode_acc(acc_m_s2)),
-            decode_dp(encode_dp(dp_pa)))
+    """What the controller reads after the sensor values crossed the wire.
+
+    Same arithmetic as decode(encode(.)) for each channel, written out because the lockstep
+    driver calls it once per cycle.  Sensor readings are bounded by their converters' full
+    scale, far inside the INT32 ranges, so only finiteness needs checking here.
+    """
+    cd = round(disp_m / DISP_M_PER_COUNT)
+    ca = round(acc_m_s2 / ACC_M_S2_PER_COUNT)
+    cp = round(dp_pa / DP_PA_PER_COUNT)
+    return cd * DISP_M_PER_COUNT, ca * ACC_M_S2_PER_COUNT, cp * DP_PA_PER_COUNT
 
 
 def roundtrip_valve(cmd_v: float) -> float:

@@ -152,6 +152,14 @@ def _sense(x, p, noise, chain, out):
         out[i] = code * lsb / chain[i]
 
 
+@numba.njit(cache=True)
+def _advance_sense(x, p, h, n_sub, u_cmd, delay_buf, head, scratch, noise, chain, out):
+    """_advance then _sense in one compiled call (one dispatch per lockstep cycle)."""
+    head = _advance(x, p, h, n_sub, u_cmd, delay_buf, head, scratch)
+    _sense(x, p, noise, chain, out)
+    return head
+
+
 def pack_params(params: PlantParams, specimen_mass_kg: float) -> np.ndarray:
     """The packed parameter vector for the compiled kernels."""
     h, v, t, s = params.hydraulics, params.valve, params.table, params.specimen
@@ -278,6 +286,19 @@ class TablePlant:
                               self._scratch)
         self.n_steps += 1
         self.t_s = self.n_steps * self.dt_s
+
+    def advance_and_sample(self, valve_cmd_v: float) -> tuple[float, float, float]:
+        """``advance(valve_cmd_v)`` then ``sample()`` in one compiled call (the lockstep SYNC)."""
+        u = float(valve_cmd_v)
+        if not math.isfinite(u):
+            raise ValueError("valve command is not finite")
+        self._head = _advance_sense(self.x, self._p, self.h_s, self.substeps, u, self._delay,
+                                    self._head, self._scratch, self._next_noise(), self._chain,
+                                    self._out)
+        self.n_steps += 1
+        self.t_s = self.n_steps * self.dt_s
+        d, a, p = self._out.tolist()
+        return d, a, p
 
     def _next_noise(self) -> np.ndarray:
         if self._noise_i >= self._noise.shape[0]:

@@ -103,12 +103,11 @@ class PlantParams:
         return PlantParams(**out)
 
 
-_SECTIONS = {f.name: f.type for f in fields(PlantParams)}
 _SECTION_TYPES = {"hydraulics": Hydraulics, "valve": Valve, "table": Table,
                   "specimen": Specimen, "sensors": Sensors, "simulation": Simulation}
 # Values that may be zero (a noise-free or delay-free study is legitimate); all others must be > 0.
-_MAY_BE_ZERO = {"lvdt_noise_m", "accel_noise_m_s2", "dp_noise_pa", "delay_s", "leakage_m3_s_pa",
-                "null_flow_pressure_m3_s_pa", "centring_stiffness_n_m", "damping_ratio"}
+_MAY_BE_ZERO = frozenset({"lvdt_noise_m", "accel_noise_m_s2", "dp_noise_pa", "delay_s", "leakage_m3_s_pa",
+                          "null_flow_pressure_m3_s_pa", "centring_stiffness_n_m", "damping_ratio"})
 
 
 def _entry_value(where: str, entry: Any) -> Any:
@@ -122,14 +121,24 @@ def _entry_value(where: str, entry: Any) -> Any:
     return entry
 
 
-def parse_plant_params(data: Mapping[str, Any], origin: str = "<dict>") -> PlantParams:
-    """Validate a parsed TOML mapping into :class:`PlantParams`."""
-    unknown = set(data) - set(_SECTION_TYPES)
+def parse_valued_sections(data: Mapping[str, Any], sections: Mapping[str, type], origin: str,
+                          may_be_zero: frozenset[str] = frozenset(),
+                          may_be_negative: frozenset[str] = frozenset(),
+                          optional_sections: frozenset[str] = frozenset()) -> dict[str, Any]:
+    """Validate ``{section: {key: value | {value, unit, source, why}}}`` into dataclasses.
+
+    Shared by the plant and controller parameter files.  Every error names the file and the
+    key.  Values must be finite numbers; they must be > 0 unless the key is in
+    ``may_be_zero`` (>= 0) or ``may_be_negative`` (any sign).
+    """
+    unknown = set(data) - set(sections)
     if unknown:
         raise ParamsError(f"{origin}: unknown section(s) {sorted(unknown)}")
-    built = {}
-    for name, cls in _SECTION_TYPES.items():
+    built: dict[str, Any] = {}
+    for name, cls in sections.items():
         sec = data.get(name)
+        if sec is None and name in optional_sections:
+            continue
         if not isinstance(sec, Mapping):
             raise ParamsError(f"{origin}: missing section [{name}]")
         expected = {f.name: f for f in fields(cls)}
@@ -150,21 +159,33 @@ def parse_plant_params(data: Mapping[str, Any], origin: str = "<dict>") -> Plant
                 v = int(v)
             else:
                 v = float(v)
-            if not math.isfinite(v) or v < 0 or (v == 0 and key not in _MAY_BE_ZERO):
-                raise ParamsError(f"{where} must be a finite positive number, got {v}")
+            if not math.isfinite(v):
+                raise ParamsError(f"{where} must be finite, got {v}")
+            if key not in may_be_negative and (v < 0 or (v == 0 and key not in may_be_zero)):
+                raise ParamsError(f"{where} must be {'>= 0' if key in may_be_zero else '> 0'}, got {v}")
             kwargs[key] = v
         built[name] = cls(**kwargs)
-    return PlantParams(**built)
+    return built
+
+
+def parse_plant_params(data: Mapping[str, Any], origin: str = "<dict>") -> PlantParams:
+    """Validate a parsed TOML mapping into :class:`PlantParams`."""
+    return PlantParams(**parse_valued_sections(data, _SECTION_TYPES, origin, may_be_zero=_MAY_BE_ZERO))
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file; errors name the file (ParamsError)."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as fh:
+            return tomllib.load(fh)
+    except OSError as exc:
+        raise ParamsError(f"{p}: cannot read parameters ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParamsError(f"{p}: not valid TOML ({exc})") from None
 
 
 def load_plant_params(path: str | Path | None = None) -> PlantParams:
     """Load and validate a plant parameter file (default: the shipped ``params.toml``)."""
     p = Path(path) if path is not None else DEFAULT_PARAMS_PATH
-    try:
-        with open(p, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise ParamsError(f"{p}: cannot read plant parameters ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParamsError(f"{p}: not valid TOML ({exc})") from None
-    return parse_plant_params(data, origin=str(p))
+    return parse_plant_params(read_toml(p), origin=str(p))
