@@ -41,6 +41,7 @@ class Controller(abc.ABC):
         self.command_limit_v = float(command_limit_v)
         self._desired = np.zeros(0)
         self.k = 0
+        self.preview_samples = 0
 
     # -- off the real-time path -----------------------------------------------------------
     def load(self, desired_acc_m_s2: np.ndarray) -> None:
@@ -70,12 +71,15 @@ class Controller(abc.ABC):
     def step(self, disp_m: float, acc_m_s2: float, dp_pa: float, ref_scale: float = 1.0) -> float:
         """One sample: measurements in, valve command [V] out.
 
-        Uses desired[k] * ref_scale as the desired acceleration (0 after the motion ends) and
-        advances k.  ``ref_scale`` lets the loop taper a start or ramp a stop down without
-        touching the controller's internals.
+        Uses desired[k + preview_samples] * ref_scale as the desired acceleration (0 after the
+        motion ends) and advances k.  ``preview_samples`` > 0 is delay compensation: a test
+        replays a motion known in advance, so the controller may act that many samples early
+        to cancel the loop's known transport delay.  ``ref_scale`` lets the loop taper a start
+        or ramp a stop down without touching the controller's internals.
         """
         k = self.k
-        a_des = self._desired[k] * ref_scale if k < self._desired.size else 0.0
+        j = k + self.preview_samples
+        a_des = self._desired[j] * ref_scale if j < self._desired.size else 0.0
         self.k = k + 1
         return self._step(a_des, disp_m, acc_m_s2, dp_pa)
 

@@ -71,13 +71,16 @@ def reference_model(plant: PlantParams, centring_hz: float, centring_damping: fl
 
 
 def lyapunov_weight(A_m: np.ndarray, B_m: np.ndarray, q_diag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """P of Eq. 20 (A_m^T P + P A_m = -Q) and the row B_m^T P C^T used by Eq. 23."""
+    """P of Eq. 20 (A_m^T P + P A_m = -Q) and the row B_m^T P C^T used by Eq. 23 (unit length)."""
     eig = np.linalg.eigvals(A_m)
     if not np.all(eig.real < 0):
         raise ControllerError(f"reference model is not Hurwitz (eigenvalues {eig})")
     Q = np.diag(q_diag)
     P = scipy.linalg.solve_continuous_lyapunov(A_m.T, -Q)
-    return P, B_m @ P @ C_OUT.T
+    b = B_m @ P @ C_OUT.T
+    # P scales with Q and the scale is absorbed by the rates Gamma of Eq. 23, so the row is
+    # normalised to unit length: Gamma then multiplies an error in (m, m/s) directly.
+    return P, b / np.linalg.norm(b)
 
 
 class TwoLoopController(Controller):
@@ -90,6 +93,10 @@ class TwoLoopController(Controller):
     def __init__(self, kind: str, dt_s: float, params: ControllerParams, plant: PlantParams,
                  tvc: TVCGains, mrac: MRACGains | None):
         super().__init__(kind, dt_s, params.mrac.command_limit_v)
+        # Delay compensation: the desired motion is known in advance, so the controller may
+        # read it ahead by the loop's known delay (see Controller.step).
+        preview_s = mrac.preview_s if mrac is not None else tvc.preview_s
+        self.preview_samples = int(round(preview_s / dt_s))
         self.params = params
         self.tvc_gains = tvc
         self.mrac_gains = mrac
@@ -112,6 +119,7 @@ class TwoLoopController(Controller):
         c[K.C_KG] = g.gain
         c[[K.C_KDR, K.C_KVR, K.C_KAR, K.C_KDF, K.C_KVF, K.C_KAF]] = (
             tvc.k_dr, tvc.k_vr, tvc.k_ar, tvc.k_df, tvc.k_vf, tvc.k_af)
+        c[K.C_KPF] = tvc.k_pf_v_mpa * 1e-6
         two_t = 2.0 / dt_s
         wv = 2.0 * math.pi * p.blend.velocity_crossover_hz
         wa = 2.0 * math.pi * p.blend.acceleration_crossover_hz

@@ -30,7 +30,8 @@ C_GP1, C_GP2, C_GU, C_SIGMA = 45, 46, 47, 48
 C_KP01, C_KP02, C_KU0 = 49, 50, 51
 C_KUMIN, C_KUMAX, C_KPMAX1, C_KPMAX2 = 52, 53, 54, 55
 C_NA, C_ND, C_NV, C_DZ, C_DT = 56, 57, 58, 59, 60
-N_C = 61
+C_KPF = 61                                                           # Delta-P feedback [V/Pa]
+N_C = 62
 
 # -- state vector -------------------------------------------------------------------------
 S_R, S_RD = 0, 1                  # generator state: r_d [m], rdot_d [m/s]
@@ -126,7 +127,7 @@ def two_loop_step(s, c, a_des, x, a, dp):
 
     # 4. Inner loop: TVC, Figure 5B (feedforward minus feedback), then command saturation.
     u = (c[C_KDR] * r + c[C_KVR] * rd + c[C_KAR] * rdd
-         - (c[C_KDF] * x + c[C_KVF] * v_hat + c[C_KAF] * a_hat))
+         - (c[C_KDF] * x + c[C_KVF] * v_hat + c[C_KAF] * a_hat + c[C_KPF] * dp))
     lim = c[C_ULIM]
     if u > lim:
         u = lim

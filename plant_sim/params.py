@@ -149,6 +149,9 @@ def parse_valued_sections(data: Mapping[str, Any], sections: Mapping[str, type],
         for key, f in expected.items():
             where = f"{origin}: {name}.{key}"
             if key not in sec:
+                if f.default is not dataclasses.MISSING:
+                    kwargs[key] = f.default
+                    continue
                 raise ParamsError(f"{where} is missing")
             v = _entry_value(where, sec[key])
             if isinstance(v, bool) or not isinstance(v, (int, float)):

@@ -34,6 +34,8 @@ class TVCGains:
     k_df: float
     k_vf: float
     k_af: float
+    k_pf_v_mpa: float = 0.0
+    preview_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +78,7 @@ class MRACGains:
     kp0_disp: float
     kp0_vel: float
     ku0: float
+    preview_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,6 +108,7 @@ _FIXED = {"generator": Generator, "tvc_paper": TVCGains, "blend": Blend, "mrac":
 _TUNED = {"tvc_tuned": TVCGains, "mrac_gains": MRACGains, "tuning": TuningMeta}
 _SIGNED = frozenset(f.name for f in fields(TVCGains)) | {"kp0_disp", "kp0_vel"}
 _ZERO_OK = frozenset({"dead_zone", "sigma", "gamma_p_disp", "gamma_p_vel", "gamma_u",
+                      "k_pf_v_mpa", "preview_s",
                       "nrms_tvc_tuned_pct", "nrms_mrac_tvc_pct", "seed"})
 
 

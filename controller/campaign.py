@@ -1,0 +1,141 @@
+"""The paper's simulation campaign: 10 motions x 5 specimen masses x 4 controllers.
+
+Each case runs the controller object built by :func:`controller.api.build_controller` against
+:class:`drivers.sim.InProcessDriver` through :func:`controller.runner.run_case`, the same
+cycle the lockstep service runs.  Cases are independent and spread over a process pool.
+
+Case conventions (the same for every controller, so comparisons are fair):
+
+* the motion is prepared by :func:`controller.motion.prepare` with its defaults;
+* a record is run at full scale unless the feasibility check finds it infeasible for the
+  heaviest specimen; then it runs at the largest feasible scale times ``SCALE_MARGIN`` for every
+  mass and controller (a lab scales a record once for a test series);
+* the sensor-noise seed depends on (record, mass) only, so the four controllers of one case
+  see the same noise.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import zlib
+from dataclasses import dataclass
+from functools import lru_cache
+from multiprocessing import get_context
+from typing import Callable, Iterable
+
+import numpy as np
+
+MASSES_KG = (0.0, 600.0, 2500.0, 7500.0, 10000.0)
+SCALE_MARGIN = 0.9
+#: Cases whose traces feed the figures in the manner of the paper's Figures 6-10.
+FIGURE_CASES = {("northridge", 7500.0), ("taft", 7500.0)}
+
+
+@dataclass(frozen=True)
+class Case:
+    record: str
+    mass_kg: float
+    controller: str
+    scale: float = 1.0
+    rate_hz: float = 1000.0
+    records_dir: str | None = None
+    keep_traces: bool = False
+    noise_seed: int | None = None
+
+    @property
+    def seed(self) -> int:
+        """Sensor-noise seed: explicit, or derived from (record, mass) only."""
+        if self.noise_seed is not None:
+            return self.noise_seed
+        return zlib.crc32(f"{self.record}/{self.mass_kg:.0f}".encode())
+
+
+@lru_cache(maxsize=32)
+def _prepared(record: str, scale: float, rate_hz: float, records_dir: str | None):
+    from controller.motion import prepare, resolve
+    return prepare(resolve(record, records_dir), rate_hz, scale=scale)
+
+
+def run_one(case: Case) -> dict:
+    """Run one case; returns its summary row (and traces when ``keep_traces``)."""
+    from controller.api import build_controller
+    from controller.metrics import summarize
+    from controller.runner import run_case
+    from drivers.sim import InProcessDriver
+
+    t0 = time.perf_counter()
+    motion = _prepared(case.record, case.scale, case.rate_hz, case.records_dir)
+    ctrl = build_controller(case.controller, 1.0 / case.rate_hz)
+    ctrl.load(motion.acc_m_s2)
+    drv = InProcessDriver(case.rate_hz, case.mass_kg, seed=case.seed)
+    res = run_case(ctrl, drv, record_signals=case.keep_traces)
+    row = {"record": case.record, "mass_kg": case.mass_kg, "controller": case.controller,
+           "scale": case.scale, "seed": case.seed,
+           **summarize(res.desired_m_s2, res.acc_m_s2, 1.0 / case.rate_hz),
+           "peak_disp_m": float(np.max(np.abs(res.disp_m))),
+           "peak_valve_cmd_v": float(np.max(np.abs(res.valve_cmd_v))),
+           "duration_s": float(res.t_s[-1]), "wall_s": time.perf_counter() - t0}
+    if ctrl.kind in ("mrac", "mrac+tvc") and case.keep_traces:
+        row["final_gains"] = dict(zip(("kp_disp_1_s2", "kp_vel_1_s", "ku"), ctrl.adaptive_gains))
+    if case.keep_traces:
+        row["traces"] = {"t_s": res.t_s, "desired_m_s2": res.desired_m_s2, "acc_m_s2": res.acc_m_s2,
+                         "disp_m": res.disp_m, "valve_cmd_v": res.valve_cmd_v,
+                         **{n: res.signal(n) for n in ("kp_disp_1_s2", "kp_vel_1_s", "ku", "r_d_m")}}
+    return row
+
+
+def record_scales(records: Iterable[str], rate_hz: float, records_dir: str | None,
+                  heaviest_kg: float) -> dict[str, float]:
+    """Scale per record: 1.0 where feasible, else SCALE_MARGIN x the largest feasible scale."""
+    from controller.motion import check_feasibility, prepare, resolve
+    from controller.motion.feasibility import InfeasibleRecord
+    from plant_sim.params import load_plant_params
+
+    plant = load_plant_params()
+    scales = {}
+    for rec in records:
+        prepared = prepare(resolve(rec, records_dir), rate_hz)
+        try:
+            check_feasibility(prepared, plant, heaviest_kg)
+            scales[rec] = 1.0
+        except InfeasibleRecord as exc:
+            scales[rec] = round(SCALE_MARGIN * exc.max_scale, 3)
+    return scales
+
+
+def build_cases(records: Iterable[str], masses: Iterable[float], controllers: Iterable[str],
+                scales: dict[str, float], rate_hz: float, records_dir: str | None) -> list[Case]:
+    cases = []
+    for rec in records:
+        for m in masses:
+            for kind in controllers:
+                keep = (rec, float(m)) in FIGURE_CASES
+                cases.append(Case(rec, float(m), kind, scales[rec], rate_hz, records_dir, keep))
+    # Longest records first keeps the pool busy to the end.
+    return cases
+
+
+def run_cases(cases: list[Case], jobs: int | None = None,
+              progress: Callable[[int, int, dict], None] | None = None) -> list[dict]:
+    """Run cases over a process pool (``jobs`` workers, default every core), in case order."""
+    jobs = jobs or os.cpu_count() or 1
+    rows: list[dict | None] = [None] * len(cases)
+    if jobs == 1:
+        for i, c in enumerate(cases):
+            rows[i] = run_one(c)
+            if progress:
+                progress(i + 1, len(cases), rows[i])
+        return rows  # type: ignore[return-value]
+    # fork shares the compiled kernels' cache state and the imported modules.
+    with get_context("fork").Pool(jobs) as pool:
+        for n, (i, row) in enumerate(pool.imap_unordered(_indexed, list(enumerate(cases))), 1):
+            rows[i] = row
+            if progress:
+                progress(n, len(cases), row)
+    return rows  # type: ignore[return-value]
+
+
+def _indexed(item: tuple[int, Case]) -> tuple[int, dict]:
+    i, case = item
+    return i, run_one(case)

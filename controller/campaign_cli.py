@@ -1,0 +1,305 @@
+"""``shaketable simulate`` (one case) and ``shaketable campaign`` (the paper's Tables 2-3, Figs 6-10)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller import paper_results as paper
+from controller.campaign import MASSES_KG, Case, build_cases, record_scales, run_cases, run_one
+
+DT_CONTROL_S = 1e-3
+
+
+# -- shared ---------------------------------------------------------------------------------
+def _controllers():
+    from controller.api import CONTROLLER_KINDS
+    return CONTROLLER_KINDS
+
+
+def _paper_motions():
+    from controller.motion import PAPER_MOTIONS
+    return PAPER_MOTIONS
+
+
+def _median(rows, **match) -> float:
+    vals = [r["nrms_time_pct"] for r in rows if all(r[k] == v for k, v in match.items())]
+    return float(np.median(vals)) if vals else float("nan")
+
+
+# -- simulate -----------------------------------------------------------------------------
+def _add_simulate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--record", default="default",
+                   help="manifest name (elcentro, taft, kobe, northridge, hachinohe, nacc1..nacc5, "
+                        "default) or a record file (.AT2, .csv, text) (default: default)")
+    p.add_argument("--mass", type=float, default=0.0, help="specimen mass [kg] (default 0)")
+    p.add_argument("--controller", default="mrac+tvc",
+                   help="tvc-paper | tvc-tuned | mrac | mrac+tvc (default mrac+tvc)")
+    p.add_argument("--scale", type=float, default=1.0, help="record scale factor (default 1)")
+    p.add_argument("--records-dir", default=None, help="ground-motion folder (default ../shared/ground_motions)")
+    p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate [Hz] (default 1000)")
+    p.add_argument("--seed", type=int, default=None, help="sensor-noise seed (default: the campaign's)")
+    p.add_argument("--out", type=Path, default=None, help="write metrics JSON and PNG figures here")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from controller.api import CONTROLLER_KINDS
+    from controller.motion import check_feasibility, prepare, resolve
+    from plant_sim.params import load_plant_params
+    from controller.base import ControllerError
+
+    if args.controller not in CONTROLLER_KINDS:
+        raise ControllerError(f"unknown controller {args.controller!r}; choose one of {', '.join(CONTROLLER_KINDS)}")
+    if not args.scale > 0:
+        raise ValueError("--scale must be > 0")
+    motion = prepare(resolve(args.record, args.records_dir), args.rate_hz, scale=args.scale)
+    check_feasibility(motion, load_plant_params(), args.mass)
+    case = Case(args.record, args.mass, args.controller, args.scale, args.rate_hz, args.records_dir,
+                keep_traces=True, noise_seed=args.seed)
+    row = run_one(case)
+    traces = row.pop("traces")
+    summary = {k: v for k, v in row.items()}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"{motion.name} x {args.mass:.0f} kg x {args.controller} (scale {args.scale:g}, "
+              f"{row['duration_s']:.1f} s simulated in {row['wall_s']:.1f} s)")
+        print(f"  time-domain NRMS   {row['nrms_time_pct']:7.3f} %")
+        print(f"  frequency error    {row['freq_error']:7.4f} g^2/Hz")
+        print(f"  peak error         {row['peak_error_pct']:7.3f} %")
+        print(f"  convergence time   {row['convergence_s']:7.2f} s")
+        print(f"  peak displacement  {1000 * row['peak_disp_m']:7.1f} mm")
+    if args.out:
+        from controller import figures
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "metrics.json").write_text(json.dumps(summary, indent=2))
+        title = f"{motion.name}, {args.mass:.0f} kg, {args.controller}"
+        gains = ({k: traces[k] for k in ("kp_disp_1_s2", "kp_vel_1_s", "ku")}
+                 if args.controller in ("mrac", "mrac+tvc") else None)
+        figures.run_overview(traces["t_s"], traces["desired_m_s2"], traces["acc_m_s2"], traces["disp_m"],
+                             traces["valve_cmd_v"], title, args.out / "overview.png", gains)
+        figures.spectra({args.controller: traces}, 1.0 / args.rate_hz, title, args.out / "spectra.png")
+        print(f"  wrote {args.out}/metrics.json, overview.png, spectra.png")
+    return 0
+
+
+# -- campaign -----------------------------------------------------------------------------
+def _add_campaign(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--records-dir", default=None,
+                   help="folder of the real records (default ../shared/ground_motions or $SHAKETABLE_RECORDS_DIR)")
+    p.add_argument("--out", type=Path, required=True, help="output folder for summary.json, tables.md and figures")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: every core)")
+    p.add_argument("--records", default=None, help="comma-separated subset of motions (default: all ten)")
+    p.add_argument("--masses", default=None, help="comma-separated subset of masses in kg (default: 0,600,2500,7500,10000)")
+    p.add_argument("--controllers", default=None, help="comma-separated subset of controllers (default: all four)")
+    p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate [Hz] (default 1000)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+
+def _parse_list(text: str | None, default, cast=str, allowed=None, what="value"):
+    if text is None:
+        return tuple(default)
+    items = tuple(cast(x.strip()) for x in text.split(",") if x.strip())
+    if allowed is not None:
+        bad = [x for x in items if x not in allowed]
+        if bad:
+            raise ValueError(f"unknown {what} {', '.join(map(str, bad))}; choose from {', '.join(map(str, allowed))}")
+    return items
+
+
+def _campaign(args: argparse.Namespace) -> int:
+    records = _parse_list(args.records, _paper_motions(), allowed=_paper_motions(), what="record")
+    masses = _parse_list(args.masses, MASSES_KG, float)
+    kinds = _parse_list(args.controllers, _controllers(), allowed=_controllers(), what="controller")
+    t0 = time.perf_counter()
+    print(f"campaign: {len(records)} motions x {len(masses)} masses x {len(kinds)} controllers "
+          f"= {len(records) * len(masses) * len(kinds)} runs on {args.jobs} workers", flush=True)
+    scales = record_scales(records, args.rate_hz, args.records_dir, max(masses))
+    for rec, s in scales.items():
+        if s < 1.0:
+            print(f"  {rec}: infeasible at full scale for {max(masses):.0f} kg; runs at scale {s:g}", flush=True)
+    cases = build_cases(records, masses, kinds, scales, args.rate_hz, args.records_dir)
+
+    def progress(n, total, row):
+        print(f"  [{n:3d}/{total}] {row['record']:<10s} {row['mass_kg']:6.0f} kg {row['controller']:<9s} "
+              f"NRMS {row['nrms_time_pct']:6.2f} %  ({row['wall_s']:.1f} s)", flush=True)
+
+    rows = run_cases(cases, args.jobs, progress)
+    wall = time.perf_counter() - t0
+    write_outputs(rows, scales, args.out, wall, figures=not args.no_figures, rate_hz=args.rate_hz)
+    print(f"campaign done in {wall:.1f} s; wrote {args.out}/summary.json, {args.out}/tables.md")
+    return 0
+
+
+def acceptance(rows: list[dict]) -> dict:
+    """The issue's acceptance figures, computed from the runs."""
+    masses = sorted({r["mass_kg"] for r in rows})
+    records = sorted({r["record"] for r in rows})
+    out: dict = {}
+    by = {(r["record"], r["mass_kg"], r["controller"]): r for r in rows}
+    worse = [f"{rec}/{m:.0f}" for rec in records for m in masses
+             if (rec, m, "mrac+tvc") in by and (rec, m, "tvc-paper") in by
+             and by[(rec, m, "mrac+tvc")]["nrms_time_pct"] >= by[(rec, m, "tvc-paper")]["nrms_time_pct"]]
+    out["mrac_tvc_below_tvc_paper_everywhere"] = not worse
+    out["mrac_tvc_not_below_tvc_paper"] = worse
+    out["median_nrms_pct"] = {k: {f"{m:.0f}": _median(rows, controller=k, mass_kg=m) for m in masses}
+                              for k in sorted({r["controller"] for r in rows})}
+    mt = out["median_nrms_pct"].get("mrac+tvc", {})
+    out["mrac_tvc_median_le_2_3_pct_every_mass"] = bool(mt) and all(v <= 2.3 for v in mt.values())
+    if masses and masses[0] == 0.0 and masses[-1] == 10000.0:
+        out["growth_bare_to_10t_pct"] = {
+            k: 100.0 * (v[f"{10000:.0f}"] / v["0"] - 1.0) for k, v in out["median_nrms_pct"].items()}
+        out["growth_paper_pct"] = paper.GROWTH_PCT
+    conv = {}
+    for k in ("mrac", "mrac+tvc"):
+        vals = [r["convergence_s"] for r in rows if r["controller"] == k and np.isfinite(r["convergence_s"])]
+        conv[k] = float(np.median(vals)) if vals else float("nan")
+    out["median_convergence_s"] = conv
+    if conv.get("mrac") and np.isfinite(conv.get("mrac", np.nan)) and conv["mrac"] > 0:
+        out["convergence_ratio_mrac_tvc_over_mrac"] = conv["mrac+tvc"] / conv["mrac"]
+    nr = by.get(("northridge", 7500.0, "mrac")), by.get(("northridge", 7500.0, "mrac+tvc"))
+    if all(nr):
+        out["northridge_7500_convergence_s"] = {"mrac": nr[0]["convergence_s"], "mrac+tvc": nr[1]["convergence_s"]}
+    tt = out["median_nrms_pct"].get("tvc-tuned", {})
+    if mt and tt:
+        out["mrac_tvc_minus_tvc_tuned_median_pct"] = {m: mt[m] - tt[m] for m in mt if m in tt}
+    return out
+
+
+def _table2(rows: list[dict]) -> str:
+    by = {(r["record"], r["mass_kg"], r["controller"]): r for r in rows}
+    kinds = [k for k in _controllers() if any(r["controller"] == k for r in rows)]
+    head = ("| record | " + " | ".join(f"{k} time %" for k in kinds) + " | paper TVC | paper MRAC+TVC | "
+            + " | ".join(f"{k} freq" for k in kinds) + " | paper TVC freq | paper MRAC+TVC freq |")
+    lines = ["### Table 2: payload 10 000 kg (ours beside the paper)", "",
+             "Time domain: RMS error / max|desired| in %.  Frequency domain: `freq_error` "
+             "(see README, Metrics) beside the paper's g^2/Hz column.", "", head,
+             "|" + "---|" * (2 * len(kinds) + 5)]
+    for rec in paper.TABLE2_10T:
+        if not any((rec, 10000.0, k) in by for k in kinds):
+            continue
+        p = paper.TABLE2_10T[rec]
+        t = [f"{by[(rec, 10000.0, k)]['nrms_time_pct']:.3f}" if (rec, 10000.0, k) in by else "–" for k in kinds]
+        f = [f"{by[(rec, 10000.0, k)]['freq_error']:.3g}" if (rec, 10000.0, k) in by else "–" for k in kinds]
+        lines.append(f"| {rec} | " + " | ".join(t) + f" | {p[0]:.3f} | {p[1]:.3f} | " + " | ".join(f)
+                     + f" | {p[2]:.3f} | {p[3]:.3f} |")
+    return "\n".join(lines)
+
+
+def _table3(rows: list[dict]) -> str:
+    kinds = [k for k in _controllers() if any(r["controller"] == k for r in rows)]
+    masses = sorted({r["mass_kg"] for r in rows})
+    lines = ["### Table 3: median and standard deviation over the motions, time-domain NRMS %", "",
+             "| mass kg | statistic | " + " | ".join(kinds) + " | paper TVC | paper MRAC+TVC |",
+             "|" + "---|" * (len(kinds) + 4)]
+    for m in masses:
+        for stat, fn in (("median", np.median), ("std", np.std)):
+            vals = []
+            for k in kinds:
+                v = [r["nrms_time_pct"] for r in rows if r["controller"] == k and r["mass_kg"] == m]
+                vals.append(f"{fn(v):.3f}" if v else "–")
+            p = paper.TABLE3.get(m)
+            pv = f" | {p[stat][0]:.3f} | {p[stat][1]:.3f} |" if p else " | – | – |"
+            lines.append(f"| {m:.0f} | {stat} | " + " | ".join(vals) + pv)
+    return "\n".join(lines)
+
+
+def _acceptance_md(acc: dict) -> str:
+    lines = ["### Acceptance figures", ""]
+    lines.append(f"- mrac+tvc below tvc-paper on every record and mass: "
+                 f"**{acc['mrac_tvc_below_tvc_paper_everywhere']}**"
+                 + (f" (not below: {', '.join(acc['mrac_tvc_not_below_tvc_paper'])})"
+                    if acc["mrac_tvc_not_below_tvc_paper"] else ""))
+    lines.append(f"- mrac+tvc median NRMS <= 2.3 % at every mass: **{acc['mrac_tvc_median_le_2_3_pct_every_mass']}** "
+                 f"({', '.join(f'{m} kg: {v:.2f} %' for m, v in acc['median_nrms_pct'].get('mrac+tvc', {}).items())}; "
+                 f"paper 1.85-2.26 %)")
+    if "growth_bare_to_10t_pct" in acc:
+        g = acc["growth_bare_to_10t_pct"]
+        lines.append("- growth of the median from bare table to 10 t: "
+                     + ", ".join(f"{k} {v:+.1f} %" for k, v in g.items())
+                     + " (paper: TVC +15 %, MRAC+TVC +7 %)")
+    c = acc["median_convergence_s"]
+    lines.append(f"- median convergence time: mrac {c.get('mrac', float('nan')):.2f} s, "
+                 f"mrac+tvc {c.get('mrac+tvc', float('nan')):.2f} s"
+                 + (f" (ratio {acc['convergence_ratio_mrac_tvc_over_mrac']:.2f}; paper about 0.5)"
+                    if "convergence_ratio_mrac_tvc_over_mrac" in acc else ""))
+    if "northridge_7500_convergence_s" in acc:
+        n = acc["northridge_7500_convergence_s"]
+        lines.append(f"- Northridge, 7500 kg (Figure 10): mrac {n['mrac']:.2f} s, mrac+tvc {n['mrac+tvc']:.2f} s")
+    if "mrac_tvc_minus_tvc_tuned_median_pct" in acc:
+        lines.append("- mrac+tvc minus tvc-tuned, median NRMS: "
+                     + ", ".join(f"{m} kg {v:+.2f} %" for m, v in acc["mrac_tvc_minus_tvc_tuned_median_pct"].items()))
+    return "\n".join(lines)
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return None if not np.isfinite(obj) else float(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def write_outputs(rows: list[dict], scales: dict, out: Path, wall_s: float, figures: bool = True,
+                  rate_hz: float = 1000.0) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    traces = {(r["record"], r["mass_kg"], r["controller"]): r.pop("traces") for r in rows if "traces" in r}
+    acc = acceptance(rows)
+    summary = {"runs": rows, "scales": scales, "acceptance": acc, "campaign_wall_s": wall_s,
+               "rate_hz": rate_hz}
+    (out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=1))
+    md = ["# Campaign results", "", f"{len(rows)} runs in {wall_s:.1f} s.  Record scales: "
+          + ", ".join(f"{k} {v:g}" for k, v in scales.items()), "", _acceptance_md(acc), "", _table2(rows), "",
+          _table3(rows), ""]
+    if figures:
+        md += ["### Figures", ""] + [f"![{p.stem}]({p.name})" for p in _figures(rows, traces, out, 1.0 / rate_hz)]
+    (out / "tables.md").write_text("\n".join(md) + "\n")
+    return summary
+
+
+def _figures(rows, traces, out: Path, dt_s: float) -> list[Path]:
+    from controller import figures as F
+    made = [F.nrms_by_mass(rows, paper.TABLE3, out / "fig_table3_nrms_by_mass.png")]
+    for rec, n in (("northridge", 6), ("taft", 7)):
+        pair = {k: traces[(rec, 7500.0, k)] for k in ("tvc-paper", "mrac+tvc") if (rec, 7500.0, k) in traces}
+        if pair:
+            made.append(F.time_history(pair, f"{rec}, 7500 kg specimen (Figure 6)",
+                                       out / f"fig6_time_{rec}_7500.png"))
+            made.append(F.spectra(pair, dt_s, f"{rec}, 7500 kg specimen (Figure 7)",
+                                  out / f"fig7_psd_{rec}_7500.png"))
+        if (rec, 7500.0, "mrac+tvc") in traces:
+            made.append(F.adaptive_gains(traces[(rec, 7500.0, "mrac+tvc")],
+                                         f"adaptive gains, {rec}, 7500 kg (Figures 8-9)",
+                                         out / f"fig8_gains_{rec}_7500.png"))
+    conv = {k: traces[("northridge", 7500.0, k)] for k in ("mrac", "mrac+tvc") if ("northridge", 7500.0, k) in traces}
+    if conv:
+        cs = {r["controller"]: r["convergence_s"] for r in rows
+              if r["record"] == "northridge" and r["mass_kg"] == 7500.0}
+        made.append(F.convergence(conv, dt_s, "tracking-error convergence, Northridge, 7500 kg (Figure 10)",
+                                  out / "fig10_convergence_northridge_7500.png", cs))
+    return made
+
+
+# -- CLI plumbing ---------------------------------------------------------------------------
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    if p.prog.endswith("simulate"):
+        _add_simulate(p)
+        p.set_defaults(_which="simulate")
+    else:
+        _add_campaign(p)
+        p.set_defaults(_which="campaign")
+
+
+def run(args: argparse.Namespace) -> int:
+    return _simulate(args) if args._which == "simulate" else _campaign(args)

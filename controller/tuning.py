@@ -1,0 +1,197 @@
+"""``shaketable tune``: tune the MRAC and the TVC baseline as the paper tunes its MRAC.
+
+Tsai et al. (2018), Numerical Simulations: the MRAC parameters were optimised by a genetic
+algorithm on the bare table (m_s = 0) driven by the synthetic motion NAcc1, minimising the
+time-domain RMS tracking error, and then used unchanged for every record and mass.  Here
+scipy's differential evolution plays the GA.  ``tvc-tuned`` gets the same optimiser, the
+same budget (function evaluations), the same case and the same objective, so the comparison
+between an adaptive outer loop and a better-tuned fixed-gain loop is fair.
+
+The result is written to ``controller/params/tuned.toml`` (or ``--out``) and committed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from controller.params import TUNED_PATH, ControllerParams, MRACGains, TVCGains, load_controller_params
+
+#: Search spaces: name, lower, upper, and whether the search runs on log10 of the value.
+MRAC_SPACE = (
+    ("gamma_p_disp", -2.0, 3.0, True),
+    ("gamma_p_vel", -2.0, 3.0, True),
+    ("gamma_u", -2.0, 3.0, True),
+    ("sigma", -3.0, 0.0, True),
+    ("kp0_disp", -15.0, 5.0, False),
+    ("kp0_vel", -6.0, 3.0, False),
+    ("ku0", 0.8, 1.25, False),
+    ("preview_s", 0.0, 0.010, False),
+)
+TVC_SPACE = (
+    ("k_df", 5.0, 150.0, False),
+    ("k_dr", 5.0, 150.0, False),
+    ("k_vr", 0.0, 6.0, False),
+    ("k_vf", 0.0, 6.0, False),
+    ("k_ar", 0.0, 0.03, False),
+    ("k_af", 0.0, 0.03, False),
+    ("k_pf_v_mpa", 0.0, 0.5, False),
+    ("preview_s", 0.0, 0.010, False),
+)
+TUNE_CASE = {"record": "nacc1", "mass_kg": 0.0}
+#: An evaluation that goes unstable or leaves the stroke scores this (NRMS in %).
+PENALTY_PCT = 1000.0
+
+
+def decode(space, x) -> dict[str, float]:
+    return {name: (10.0 ** v if log else float(v)) for (name, _, _, log), v in zip(space, x)}
+
+
+def _with_candidate(params: ControllerParams, which: str, values: dict[str, float]) -> ControllerParams:
+    if which == "mrac":
+        return dataclasses.replace(params, mrac_gains=dataclasses.replace(params.mrac_gains, **values))
+    return dataclasses.replace(params, tvc_tuned=dataclasses.replace(params.tvc_tuned, **values))
+
+
+# Worker-process state: the prepared motion and the base parameters are loaded once per worker.
+_WORKER: dict = {}
+
+
+def _init_worker(records_dir: str | None, rate_hz: float) -> None:
+    from controller.motion import prepare, resolve
+    motion = prepare(resolve(TUNE_CASE["record"], records_dir), rate_hz)
+    _WORKER.update(desired=motion.acc_m_s2, rate_hz=rate_hz, params=load_controller_params())
+
+
+def evaluate(which: str, x: np.ndarray) -> float:
+    """Objective: time-domain NRMS [%] of the candidate on the bare table with NAcc1."""
+    from controller.api import build_controller
+    from controller.metrics import nrms_time_pct
+    from controller.runner import run_case
+    from drivers.sim import InProcessDriver
+
+    space = MRAC_SPACE if which == "mrac" else TVC_SPACE
+    params = _with_candidate(_WORKER["params"], which, decode(space, x))
+    kind = "mrac+tvc" if which == "mrac" else "tvc-tuned"
+    ctrl = build_controller(kind, 1.0 / _WORKER["rate_hz"], params=params)
+    ctrl.load(_WORKER["desired"])
+    drv = InProcessDriver(_WORKER["rate_hz"], TUNE_CASE["mass_kg"], seed=tune_seed())
+    res = run_case(ctrl, drv, record_signals=False)
+    stroke = drv.params.table.stroke_m
+    if not np.all(np.isfinite(res.acc_m_s2)) or np.max(np.abs(res.disp_m)) >= 0.98 * stroke:
+        return PENALTY_PCT
+    return float(min(nrms_time_pct(res.desired_m_s2, res.acc_m_s2), PENALTY_PCT))
+
+
+def tune_seed() -> int:
+    """Sensor-noise seed of the tuning case (fixed, so the objective is deterministic)."""
+    return 12345
+
+
+class _Objective:
+    """Picklable objective for the process pool."""
+
+    def __init__(self, which: str):
+        self.which = which
+
+    def __call__(self, x):
+        return evaluate(self.which, np.asarray(x))
+
+
+def tune_one(which: str, budget: int, seed: int, jobs: int, records_dir: str | None,
+             rate_hz: float, log=print) -> tuple[dict[str, float], float, int]:
+    """Differential evolution with ``budget`` objective evaluations; returns (values, NRMS, evals)."""
+    from scipy.optimize import differential_evolution
+
+    space = MRAC_SPACE if which == "mrac" else TVC_SPACE
+    bounds = [(lo, hi) for _, lo, hi, _ in space]
+    dim = len(space)
+    popsize = 5
+    pop = popsize * dim
+    maxiter = max(1, budget // pop - 1)
+    t0 = time.perf_counter()
+    gen = [0]
+
+    def progress(xk, convergence=None):
+        gen[0] += 1
+        log(f"  {which}: generation {gen[0]}/{maxiter}, {time.perf_counter() - t0:.0f} s elapsed")
+        return False
+
+    with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker,
+                             initargs=(records_dir, rate_hz)) as pool:
+        result = differential_evolution(
+            _Objective(which), bounds, maxiter=maxiter, popsize=popsize, seed=seed, tol=0.0,
+            mutation=(0.5, 1.0), recombination=0.7, polish=False, init="latinhypercube",
+            updating="deferred", workers=pool.map, callback=progress)
+    return decode(space, result.x), float(result.fun), int(result.nfev)
+
+
+def _fmt(v: float) -> str:
+    return repr(float(v))
+
+
+def write_tuned(path: Path, tvc: dict[str, float], mrac: dict[str, float], meta: dict) -> None:
+    lines = ["# Written by `shaketable tune` (controller/tuning.py).  Tuned once on the bare table",
+             "# with NAcc1 (time-domain NRMS), then used unchanged for every record and mass.",
+             f"# {meta['when']}: differential evolution, budget {meta['budget']} evaluations each,",
+             f"# seed {meta['seed']}, {meta['rate_hz']:.0f} Hz.", "", "[tvc_tuned]"]
+    lines += [f"{k} = {_fmt(v)}" for k, v in tvc.items()]
+    lines += ["", "[mrac_gains]"]
+    lines += [f"{k} = {_fmt(v)}" for k, v in mrac.items()]
+    lines += ["", "[tuning]", f"budget_evaluations = {meta['budget']}", f"seed = {meta['seed']}",
+              f"nrms_tvc_tuned_pct = {_fmt(meta['nrms_tvc'])}", f"nrms_mrac_tvc_pct = {_fmt(meta['nrms_mrac'])}", ""]
+    path.write_text("\n".join(lines))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--budget", type=int, default=400,
+                   help="objective evaluations for EACH of the two tunings (default 400)")
+    p.add_argument("--seed", type=int, default=2018, help="optimiser seed (default 2018)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                   help="worker processes (default: every core)")
+    p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate (default 1000)")
+    p.add_argument("--records-dir", default=None,
+                   help="ground-motion folder (not needed: NAcc1 is synthetic)")
+    p.add_argument("--only", choices=("mrac", "tvc"), default=None,
+                   help="tune only one of the two (the other keeps its current values)")
+    p.add_argument("--out", type=Path, default=TUNED_PATH,
+                   help=f"parameter file to write (default {TUNED_PATH})")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.budget < 20:
+        raise ValueError("--budget must be at least 20 evaluations")
+    current = load_controller_params()
+    tvc = {f.name: getattr(current.tvc_tuned, f.name) for f in dataclasses.fields(TVCGains)}
+    mrac = {f.name: getattr(current.mrac_gains, f.name) for f in dataclasses.fields(MRACGains)}
+    meta = {"budget": args.budget, "seed": args.seed, "rate_hz": args.rate_hz,
+            "when": time.strftime("%Y-%m-%d"),
+            "nrms_tvc": current.tuning.nrms_tvc_tuned_pct if current.tuning else 0.0,
+            "nrms_mrac": current.tuning.nrms_mrac_tvc_pct if current.tuning else 0.0}
+    for which in ("tvc", "mrac"):
+        if args.only and args.only != which:
+            continue
+        print(f"tuning {'tvc-tuned' if which == 'tvc' else 'mrac (inside mrac+tvc)'} on the bare table "
+              f"with NAcc1: budget {args.budget} evaluations, {args.jobs} workers", flush=True)
+        values, nrms, nfev = tune_one(which, args.budget, args.seed, args.jobs, args.records_dir,
+                                      args.rate_hz, log=lambda m: print(m, flush=True))
+        print(f"  best NRMS {nrms:.3f} % after {nfev} evaluations: "
+              + ", ".join(f"{k}={v:.4g}" for k, v in values.items()), flush=True)
+        if which == "tvc":
+            tvc.update(values)
+            meta["nrms_tvc"] = nrms
+        else:
+            mrac.update(values)
+            meta["nrms_mrac"] = nrms
+    write_tuned(args.out, tvc, mrac, meta)
+    print(f"wrote {args.out}")
+    return 0
+
+
