@@ -120,16 +120,8 @@ def cosine_taper(acc_m_s2: np.ndarray, dt_s: float, taper_s: float = 1.0) -> np.
     return a
 
 
-def bandpass(acc_m_s2: np.ndarray, dt_s: float, band_hz: tuple[float | None, float | None] = (0.1, 30.0),
-             order: int = 4) -> np.ndarray:
-    """Zero-phase Butterworth band-pass (``sosfiltfilt``); either edge may be None.
-
-    ``order`` is the order of the forward pass; filtering forwards and backwards squares the
-    magnitude response (-6 dB at the edges) and cancels the phase.  The record is padded with
-    zeros of total length 1.5 * order / f_lo (Boore & Bommer 2005) before filtering and cut back
-    afterwards, so the filter's transients do not fold into the motion.
-    """
-    a = np.asarray(acc_m_s2, dtype=float)
+def _butter_sos(dt_s: float, band_hz: tuple[float | None, float | None], order: int) -> np.ndarray | None:
+    """Second-order sections of the Butterworth band-pass (or high/low-pass if one edge is None)."""
     f_lo, f_hi = band_hz
     nyquist_hz = 0.5 / dt_s
     if f_hi is not None and not 0.0 < f_hi < nyquist_hz:
@@ -137,17 +129,75 @@ def bandpass(acc_m_s2: np.ndarray, dt_s: float, band_hz: tuple[float | None, flo
     if f_lo is not None and not 0.0 < f_lo < (f_hi if f_hi is not None else nyquist_hz):
         raise ValueError(f"band-pass lower edge {f_lo} Hz must be > 0 and below the upper edge")
     if f_lo is None and f_hi is None:
-        return a.copy()
+        return None
     if f_lo is not None and f_hi is not None:
-        sos = butter(order, [f_lo, f_hi], btype="bandpass", fs=1.0 / dt_s, output="sos")
-    elif f_lo is not None:
-        sos = butter(order, f_lo, btype="highpass", fs=1.0 / dt_s, output="sos")
-    else:
-        sos = butter(order, f_hi, btype="lowpass", fs=1.0 / dt_s, output="sos")
-    pad_s = 0.75 * order / (f_lo if f_lo is not None else f_hi)
-    pad = np.zeros(int(math.ceil(pad_s / dt_s)))
-    out = sosfiltfilt(sos, np.concatenate([pad, a, pad]), padtype=None)
-    return out[pad.size:pad.size + a.size]
+        return butter(order, [f_lo, f_hi], btype="bandpass", fs=1.0 / dt_s, output="sos")
+    if f_lo is not None:
+        return butter(order, f_lo, btype="highpass", fs=1.0 / dt_s, output="sos")
+    return butter(order, f_hi, btype="lowpass", fs=1.0 / dt_s, output="sos")
+
+
+def _filter_padded(acc_m_s2: np.ndarray, dt_s: float, band_hz: tuple[float | None, float | None],
+                   order: int) -> tuple[np.ndarray, int]:
+    """Zero-phase filtered record with its zero pads kept, and the pad length in samples.
+
+    Pads of total length 1.5 * order / f_c (Boore & Bommer 2005, Eq. 2), f_c the lower edge
+    (or the upper one for a low-pass), give the acausal filter's transients room.
+    """
+    a = np.asarray(acc_m_s2, dtype=float)
+    sos = _butter_sos(dt_s, band_hz, order)
+    if sos is None:
+        return a.copy(), 0
+    f_c = band_hz[0] if band_hz[0] is not None else band_hz[1]
+    n_pad = int(math.ceil(0.75 * order / f_c / dt_s))
+    pad = np.zeros(n_pad)
+    return sosfiltfilt(sos, np.concatenate([pad, a, pad]), padtype=None), n_pad
+
+
+def bandpass(acc_m_s2: np.ndarray, dt_s: float, band_hz: tuple[float | None, float | None] = (0.1, 30.0),
+             order: int = 4) -> np.ndarray:
+    """Zero-phase Butterworth band-pass (``sosfiltfilt``), cut back to the record's length.
+
+    Either edge may be None (high-pass or low-pass only).  ``order`` is the order of one pass;
+    filtering forwards and backwards squares the magnitude response (-6 dB at the edges) and
+    cancels the phase, so peaks keep their timing.  The record is zero-padded before filtering
+    (see :func:`_filter_padded`).  What the filter spreads into the pads is dropped here; see
+    :func:`band_limit` for the version that keeps the motion's rest state.
+    """
+    out, n_pad = _filter_padded(acc_m_s2, dt_s, band_hz, order)
+    return out[n_pad:out.size - n_pad]
+
+
+def _smooth_ramp(n: int) -> np.ndarray:
+    """0 -> 1 over n samples as 6x^5 - 15x^4 + 10x^3: value, slope and curvature 0 at the start."""
+    x = np.arange(n) / n
+    return x ** 3 * (10.0 - 15.0 * x + 6.0 * x * x)
+
+
+def band_limit(acc_m_s2: np.ndarray, dt_s: float, band_hz: tuple[float | None, float | None] = (0.1, 30.0),
+               order: int = 4, ramp_s: float = 1.0) -> np.ndarray:
+    """Band-pass a record and return the acceleration of a table that starts and ends at rest.
+
+    A high-pass filter moves part of every record into the zero pads: a long-period precursor
+    and tail whose velocity and displacement are not zero where the record starts and ends.
+    Cutting the pads off (as :func:`bandpass` does) throws that state away, and integrating
+    from rest then drifts: on the classic El Centro NS record, 0.58 m of displacement instead of
+    0.10 m.  So here the displacement of the whole padded, filtered record is formed, cut to the
+    record's window, brought to zero over ``ramp_s`` at both ends with a C2-smooth ramp, and
+    differentiated twice (central differences) back to acceleration.
+    """
+    y, n_pad = _filter_padded(acc_m_s2, dt_s, band_hz, order)
+    _, disp = integrate(y, dt_s)
+    d = disp[n_pad:disp.size - n_pad].copy()
+    n = min(int(round(ramp_s / dt_s)), d.size // 2)
+    if n > 0:
+        ramp = _smooth_ramp(n)
+        d[:n] *= ramp
+        d[-n:] *= ramp[::-1]
+    d -= np.linspace(d[0], d[-1], d.size)  # exactly zero ends (a no-op with a ramp)
+    acc = np.diff(d, 2, prepend=0.0, append=0.0) / (dt_s * dt_s)
+    acc[0] = acc[-1] = 0.0  # the ramp's curvature is zero at both ends
+    return acc
 
 
 def resample(acc_m_s2: np.ndarray, dt_s: float, rate_hz: float) -> np.ndarray:
@@ -296,7 +346,7 @@ def prepare(motion: GroundMotion, rate_hz: float, scale: float = 1.0, *,
             a = come_to_rest(a, motion.dt_s)
         a = resample(a, motion.dt_s, rate_hz)
         if band_hz is not None:
-            a = cosine_taper(bandpass(a, dt_out, band_hz, filter_order), dt_out, taper_s)
+            a = band_limit(a, dt_out, band_hz, filter_order, taper_s)
         if rest_correction:
             a = come_to_rest(a, dt_out)
     except ValueError as exc:

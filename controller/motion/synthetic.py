@@ -7,26 +7,32 @@ Design of Buildings) Sec. 5.1.5, which is what Chinese laboratories match artifi
 The five records here use five different (intensity, site class, design group) cases, so they
 differ in amplitude and in frequency content (characteristic period T_g from 0.30 s to 0.95 s):
 
-========  ==============================  =====  =====  ========  ===========  ==========
-record    GB 50011 case (rare earthquake)  site  group  T_g [s]   alpha_max    PGA approx
-========  ==============================  =====  =====  ========  ===========  ==========
-NAcc1     intensity 7 (0.10 g)             II     1      0.40      0.50         0.22 g
-NAcc2     intensity 7 (0.15 g)             I1     1      0.30      0.72         0.32 g
-NAcc3     intensity 8 (0.20 g)             II     2      0.45      0.90         0.40 g
-NAcc4     intensity 7 (0.15 g)             III    2      0.60      0.72         0.32 g
-NAcc5     intensity 7 (0.10 g)             IV     3      0.95      0.50         0.22 g
-default   intensity 7 (0.10 g)             II     1      0.40      0.50         0.22 g
-========  ==============================  =====  =====  ========  ===========  ==========
+========  ==============================  =====  =====  =======  =========  ========  ==========
+record    GB 50011 case (rare earthquake)  site  group  T_g [s]  alpha_max  code PGA  record PGA
+========  ==============================  =====  =====  =======  =========  ========  ==========
+NAcc1     intensity 7 (0.10 g)             II     1      0.40     0.50       220 gal   0.29 g
+NAcc2     intensity 7 (0.15 g)             I1     1      0.30     0.72       310 gal   0.35 g
+NAcc3     intensity 7 (0.15 g)             II     3      0.50     0.72       310 gal   0.37 g
+NAcc4     intensity 7 (0.15 g)             III    2      0.60     0.72       310 gal   0.36 g
+NAcc5     intensity 7 (0.10 g)             IV     3      0.95     0.50       220 gal   0.30 g
+default   intensity 7 (0.10 g)             II     1      0.40     0.50       220 gal   0.29 g
+========  ==============================  =====  =====  =======  =========  ========  ==========
 
 "Rare earthquake" (罕遇地震, 2 % in 50 years) levels are used because they give the 0.2-0.4 g
 peak accelerations of shaking-table tests; as the code requires for rare earthquakes, T_g is the
-Table 5.1.4-2 value + 0.05 s.  The PGA column is what spectrum matching gives (roughly
-alpha_max g / 2.25, the code's own ratio in Table 5.1.2-2), not a separate scaling.
+Table 5.1.4-2 value + 0.05 s.  "code PGA" is the peak the code asks of time histories for that
+case (Table 5.1.2-2).  No separate PGA scaling is applied: spectrum matching alone sets the
+peak, and white-noise-based records come out 10-35 % above the code value because their peaks
+are sharper than those of recorded motions; the spectrum, not the PGA, is what is matched.
 
 Generation (the classic SIMQKE scheme, Gasparini & Vanmarcke 1976): Gaussian white noise from a
 seeded generator, shaped by the Jennings, Housner & Tsai (1968) envelope (quadratic rise,
 constant strong phase, exponential decay), then iterative correction of its Fourier amplitudes
-by the ratio target/actual 5 %-damped PSA (phases kept) until the spectrum matches.  Everything
+by the ratio target/actual 5 %-damped PSA (phases kept) until the spectrum matches over
+0.05-4 s.  Below that band the correction rolls off to zero (at half the lowest matched
+frequency): left uncontrolled, the noise's long-period content gave 0.15-0.40 m of table
+displacement depending on the seed, and with the roll-off 0.09-0.16 m after :func:`prepare`,
+which a +/-250 mm table can follow at full scale.  Everything
 is a pure function of the seed: the same seed gives the same record bit for bit.
 """
 
@@ -149,10 +155,13 @@ def synthesize(target: GB50011Spectrum, duration_s: float, dt_s: float, seed: in
     nfft = next_fast_len(2 * n)  # zero padding: the correction must not wrap the tail onto the start
     f = rfftfreq(nfft, dt_s)
     f_match = 1.0 / periods[::-1]  # ascending frequency
+    log_f = np.log(np.maximum(f, 1e-6 * f_match[0]))
+    # Below the band: 1 at f_min, half-cosine (in log f) to 0 at f_min / 2, 0 below _F_CUT_HZ.
+    x = np.clip((log_f - np.log(0.5 * f_match[0])) / np.log(2.0), 0.0, 1.0)
+    below = np.where(f < _F_CUT_HZ, 0.0, 0.5 - 0.5 * np.cos(np.pi * x))
     for _ in range(iterations):
         ratio = (target_psa / response_spectrum(acc, dt_s, periods, target.damping))[::-1]
-        corr = np.interp(np.log(np.maximum(f, 1e-9)), np.log(f_match), ratio)  # flat outside the band
-        corr[f < _F_CUT_HZ] = 0.0
+        corr = np.interp(log_f, np.log(f_match), ratio) * below  # flat above the band
         acc = irfft(rfft(acc, nfft) * corr, nfft)[:n]
         acc *= env / env.max()  # keep the envelope: no energy leaks into the quiet ends
     achieved = response_spectrum(acc, dt_s, periods, target.damping) / target_psa
@@ -169,14 +178,14 @@ def synthesize(target: GB50011Spectrum, duration_s: float, dt_s: float, seed: in
     return GroundMotion(name=name, acc_m_s2=acc, dt_s=dt_s, units_in="m/s^2", provenance=prov)
 
 
-# The paper's five artificial records (module docstring table).  25 s total with a 10 s strong
-# phase: GB 50011 Sec. 5.1.2 asks for an effective duration of at least 5-10 fundamental periods
-# and >= 15 s; the decay to ~5 % by the end keeps the record's end quiet.
-_RECORD_ENVELOPE_S = (2.0, 12.0, 0.23)
+# The paper's five artificial records (module docstring table).  25 s total with a 13 s strong
+# phase: GB 50011 Sec. 5.1.2 asks for an effective duration of 5-10 fundamental periods and
+# at least 15 s; the decay to 3 % by the end keeps the record's end quiet.
+_RECORD_ENVELOPE_S = (2.0, 15.0, 0.35)
 NACC_CASES = {
     "nacc1": (GB50011Spectrum("7", "II", 1), 1),
     "nacc2": (GB50011Spectrum("7(0.15g)", "I1", 1), 2),
-    "nacc3": (GB50011Spectrum("8", "II", 2), 3),
+    "nacc3": (GB50011Spectrum("7(0.15g)", "II", 3), 3),
     "nacc4": (GB50011Spectrum("7(0.15g)", "III", 2), 4),
     "nacc5": (GB50011Spectrum("7", "IV", 3), 5),
 }
