@@ -14,6 +14,8 @@ from drivers.base import (Driver, DriverError, DriverIOError, DriverOpenError, D
 #: name -> (module, class).  Add a backend by adding a row.
 BACKENDS: dict[str, tuple[str, str]] = {
     "sim": ("drivers.sim", "InProcessDriver"),
+    "can": ("drivers.canopen.master", "CanOpenDriver"),
+    "daq": ("drivers.daq", "DaqDriver"),
 }
 
 

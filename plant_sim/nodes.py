@@ -1,0 +1,480 @@
+"""The HIL simulator's CAN nodes: a CiA 408 servo valve and two CiA 404 sensors.
+
+Each node has the object dictionary of its shipped EDS (``drivers/eds/*.eds``, parsed by the
+``canopen`` library, so the schema is the master's), an SDO server, the CiA 301 NMT slave
+state machine and a heartbeat producer.  The valve also runs the CiA 408 device state machine
+of :mod:`drivers.canopen.protocol` and consumes the master's heartbeat (0x1016).
+
+The nodes do not own the bus: they hand frames to a transmitter (the simulator), which may
+drop or delay them (fault injection) or suppress everything (silent node, bus-off).  The SDO
+server here is written from CiA 301 rather than borrowed from ``canopen``, so the interop
+tests, which drive these nodes with the ``canopen`` client, compare two implementations.
+
+Per-SYNC methods (``valve_command_counts``, ``tpdo``) use pre-built messages and
+:class:`struct.Struct` packers; SDO and NMT handling is off the cyclic path.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import struct
+from typing import Callable
+
+from drivers.canopen import protocol as P
+
+_log = logging.getLogger(__name__)
+
+# CiA 301 SDO abort codes (Table 22) used by this server.
+ABORT_TOGGLE = 0x05030000
+ABORT_COMMAND = 0x05040001
+ABORT_WRITE_RO = 0x06010002
+ABORT_READ_WO = 0x06010001
+ABORT_NO_OBJECT = 0x06020000
+ABORT_LENGTH = 0x06070010
+ABORT_NO_SUBINDEX = 0x06090011
+ABORT_VALUE_HIGH = 0x06090031
+ABORT_VALUE_LOW = 0x06090032
+ABORT_GENERAL = 0x08000000
+ABORT_STATE = 0x08000022  # data cannot be transferred because of the present device state
+
+_SDO_HEADER = struct.Struct("<BHB")
+_SDO_EXPEDITED = struct.Struct("<BHB4s")
+_SDO_ABORT = struct.Struct("<BHBI")
+_U32 = struct.Struct("<I")
+
+
+class SdoAbort(Exception):
+    """An SDO request the server refuses, with its CiA 301 abort code."""
+
+    def __init__(self, code: int, why: str = ""):
+        super().__init__(f"SDO abort 0x{code:08X} {why}")
+        self.code = code
+
+
+class ObjectStore:
+    """Values of one node's object dictionary, typed by its EDS.
+
+    ``on_write[(index, sub)]`` callbacks validate and apply a write (they may raise
+    :class:`SdoAbort`); ``on_read[(index, sub)]`` callbacks produce live values.
+    """
+
+    def __init__(self, eds_path, node_id: int):
+        import canopen
+
+        self.od = canopen.import_od(str(eds_path), node_id)
+        self.node_id = node_id
+        self.vars: dict[tuple[int, int], object] = {}
+        for obj in self.od.values():
+            if hasattr(obj, "subindices"):
+                for sub, var in obj.subindices.items():
+                    self.vars[(obj.index, sub)] = var
+            else:
+                self.vars[(obj.index, 0)] = obj
+        self.values: dict[tuple[int, int], object] = {}
+        self.on_write: dict[tuple[int, int], Callable[[object], None]] = {}
+        self.on_read: dict[tuple[int, int], Callable[[], object]] = {}
+        self.reset(0x0000, 0xFFFF)
+
+    def reset(self, lo: int, hi: int) -> None:
+        """Restore the EDS defaults of the objects in [lo, hi] (CiA 301 reset communication: 0x1000..0x1FFF)."""
+        for key, var in self.vars.items():
+            if lo <= key[0] <= hi:
+                self.values[key] = var.default if var.default is not None else (
+                    "" if var.data_type == 0x0009 else 0)
+
+    def var(self, index: int, sub: int):
+        v = self.vars.get((index, sub))
+        if v is None:
+            raise SdoAbort(ABORT_NO_SUBINDEX if any(k[0] == index for k in self.vars) else ABORT_NO_OBJECT)
+        return v
+
+    def get(self, index: int, sub: int = 0):
+        cb = self.on_read.get((index, sub))
+        return cb() if cb else self.values[(index, sub)]
+
+    def set(self, index: int, sub: int, value, check: bool = True) -> None:
+        """Write a value (with the same checks and callbacks as an SDO download)."""
+        var = self.var(index, sub)
+        if check:
+            if var.access_type in ("ro", "const"):
+                raise SdoAbort(ABORT_WRITE_RO)
+            if isinstance(value, int):
+                if var.max is not None and value > var.max:
+                    raise SdoAbort(ABORT_VALUE_HIGH)
+                if var.min is not None and value < var.min:
+                    raise SdoAbort(ABORT_VALUE_LOW)
+        cb = self.on_write.get((index, sub))
+        if cb:
+            cb(value)
+        self.values[(index, sub)] = value
+
+    def read_bytes(self, index: int, sub: int) -> bytes:
+        var = self.var(index, sub)
+        if var.access_type == "wo":
+            raise SdoAbort(ABORT_READ_WO)
+        return var.encode_raw(self.get(index, sub))
+
+    def write_bytes(self, index: int, sub: int, data: bytes) -> None:
+        var = self.var(index, sub)
+        if var.fixed_size and len(data) != len(var) // 8:
+            raise SdoAbort(ABORT_LENGTH, f"{len(data)} bytes for a {len(var)}-bit object")
+        self.set(index, sub, var.decode_raw(data))
+
+
+class SdoServer:
+    """CiA 301 SDO server: expedited download, expedited and segmented upload."""
+
+    def __init__(self, store: ObjectStore):
+        self.store = store
+        self._upload: bytes | None = None
+        self._upload_pos = 0
+        self._toggle = 0
+        self._mux = (0, 0)
+
+    def handle(self, req: bytes) -> bytes:
+        """The 8-byte response to an 8-byte request."""
+        if len(req) != 8:
+            return self._abort(0, 0, ABORT_COMMAND)
+        ccs = req[0] >> 5
+        index, sub = struct.unpack_from("<HB", req, 1)
+        try:
+            if ccs == 1:    # initiate download
+                return self._download(req, index, sub)
+            if ccs == 2:    # initiate upload
+                return self._initiate_upload(index, sub)
+            if ccs == 3:    # upload segment
+                return self._upload_segment(req)
+            if ccs == 4:    # abort from the client
+                self._upload = None
+                return b""
+            return self._abort(index, sub, ABORT_COMMAND)
+        except SdoAbort as exc:
+            self._upload = None
+            return self._abort(*((index, sub) if ccs != 3 else self._mux), exc.code)
+
+    def _download(self, req: bytes, index: int, sub: int) -> bytes:
+        cmd = req[0]
+        if not cmd & 0x02:  # segmented download: every writable object here is <= 4 bytes
+            raise SdoAbort(ABORT_COMMAND, "segmented download not supported")
+        n = 4 - ((cmd >> 2) & 0x3) if cmd & 0x01 else 4
+        self.store.write_bytes(index, sub, bytes(req[4:4 + n]))
+        return _SDO_EXPEDITED.pack(0x60, index, sub, b"\0\0\0\0")
+
+    def _initiate_upload(self, index: int, sub: int) -> bytes:
+        data = self.store.read_bytes(index, sub)
+        if len(data) <= 4:
+            cmd = 0x43 | ((4 - len(data)) << 2)
+            return _SDO_EXPEDITED.pack(cmd, index, sub, data.ljust(4, b"\0"))
+        self._upload, self._upload_pos, self._toggle, self._mux = data, 0, 0, (index, sub)
+        return _SDO_EXPEDITED.pack(0x41, index, sub, _U32.pack(len(data)))
+
+    def _upload_segment(self, req: bytes) -> bytes:
+        if self._upload is None:
+            raise SdoAbort(ABORT_COMMAND, "no upload in progress")
+        toggle = (req[0] >> 4) & 1
+        if toggle != self._toggle:
+            raise SdoAbort(ABORT_TOGGLE)
+        chunk = self._upload[self._upload_pos:self._upload_pos + 7]
+        self._upload_pos += len(chunk)
+        last = self._upload_pos >= len(self._upload)
+        cmd = (toggle << 4) | ((7 - len(chunk)) << 1) | (1 if last else 0)
+        self._toggle ^= 1
+        if last:
+            self._upload = None
+        return bytes([cmd]) + chunk.ljust(7, b"\0")
+
+    @staticmethod
+    def _abort(index: int, sub: int, code: int) -> bytes:
+        return _SDO_ABORT.pack(0x80, index, sub, code)
+
+
+class Transmitter:
+    """What a node needs from the simulator: send now, or send after a delay (late-frame fault)."""
+
+    def send(self, msg) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def send_later(self, msg, delay_s: float) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+def _frame(cob: int, dlc: int):
+    import can
+
+    return can.Message(arbitration_id=cob, data=bytearray(dlc), is_extended_id=False)
+
+
+class CanNode:
+    """CiA 301 slave: object dictionary, SDO server, NMT state, heartbeat, EMCY, one TPDO."""
+
+    role = "node"
+
+    def __init__(self, node_id: int, eds_path, tx: Transmitter, tpdo_struct: struct.Struct,
+                 serial: int, fault_seed: int = 0):
+        self.node_id = node_id
+        self.tx = tx
+        self.store = ObjectStore(eds_path, node_id)
+        self.sdo = SdoServer(self.store)
+        self.serial = serial
+        self.store.values[(0x1018, 4)] = serial
+        self.nmt_state = P.NmtState.BOOT_UP
+        self._hb_msg = _frame(P.COB_HEARTBEAT_BASE + node_id, 1)
+        self._emcy_msg = _frame(P.COB_EMCY_BASE + node_id, P.EMCY_STRUCT.size)
+        self._sdo_msg = _frame(P.COB_SDO_TX_BASE + node_id, 8)
+        self.tpdo_msg = _frame(P.COB_TPDO1_BASE + node_id, tpdo_struct.size)
+        self.tpdo_struct = tpdo_struct
+        self.next_hb_t = 0.0
+        self._rng = random.Random((fault_seed << 8) ^ node_id)
+        self.drop_permille = 0
+        self.late_s = 0.0
+        self.silent = False
+        self.counters = {"tpdo_sent": 0, "tpdo_dropped": 0, "tpdo_late": 0, "sdo": 0, "emcy_sent": 0,
+                         "bad_frames": 0}
+        f = P.OD_FAULTS
+        self.store.on_write[(f, P.FAULT_SUB_DROP_PERMILLE)] = self._set_drop
+        self.store.on_write[(f, P.FAULT_SUB_LATE_US)] = lambda v: setattr(self, "late_s", v * 1e-6)
+        self.store.on_write[(f, P.FAULT_SUB_SILENT)] = lambda v: setattr(self, "silent", bool(v))
+
+    def _set_drop(self, v) -> None:
+        self.drop_permille = int(v)
+
+    # -- NMT ---------------------------------------------------------------------------------
+    @property
+    def heartbeat_period_s(self) -> float:
+        return self.store.values[(0x1017, 0)] * 1e-3
+
+    def boot(self, now: float) -> None:
+        """Power-on: boot-up message (heartbeat state 0), then PRE-OPERATIONAL (CiA 301 7.2.8.2)."""
+        self.nmt_state = P.NmtState.BOOT_UP
+        self.send_heartbeat(now)
+        self.nmt_state = P.NmtState.PRE_OPERATIONAL
+
+    def on_nmt(self, cmd: int, now: float) -> None:
+        old = self.nmt_state
+        if cmd == P.NmtCommand.START:
+            self.nmt_state = P.NmtState.OPERATIONAL
+        elif cmd == P.NmtCommand.STOP:
+            self.nmt_state = P.NmtState.STOPPED
+        elif cmd == P.NmtCommand.ENTER_PRE_OPERATIONAL:
+            self.nmt_state = P.NmtState.PRE_OPERATIONAL
+        elif cmd == P.NmtCommand.RESET_COMMUNICATION:
+            self.store.reset(0x1000, 0x1FFF)
+            self.store.values[(0x1018, 4)] = self.serial
+            self.reset_communication()
+            self.boot(now)
+        elif cmd == P.NmtCommand.RESET_NODE:
+            self.store.reset(0x0000, 0xFFFF)
+            self.store.values[(0x1018, 4)] = self.serial
+            self.reset_application()
+            self.reset_communication()
+            self.boot(now)
+        else:
+            self.counters["bad_frames"] += 1
+            return
+        if self.nmt_state != old:
+            self.on_state_change(old, self.nmt_state, now)
+            # A heartbeat at once on a state change, so the master need not wait a period.
+            self.send_heartbeat(now)
+
+    def on_state_change(self, old: int, new: int, now: float) -> None:
+        pass
+
+    def reset_communication(self) -> None:
+        pass
+
+    def reset_application(self) -> None:
+        self.drop_permille, self.late_s, self.silent = 0, 0.0, False
+
+    def send_heartbeat(self, now: float) -> None:
+        self._hb_msg.data[0] = self.nmt_state
+        self.send(self._hb_msg)
+        period = self.heartbeat_period_s
+        self.next_hb_t = now + period if period > 0 else float("inf")
+
+    def send(self, msg) -> None:
+        if not self.silent:
+            self.tx.send(msg)
+
+    def emcy(self, code: int, register: int, vendor: bytes = b"") -> None:
+        self.store.values[(0x1001, 0)] = register
+        P.EMCY_STRUCT.pack_into(self._emcy_msg.data, 0, code, register, vendor[:5].ljust(5, b"\0"))
+        self.counters["emcy_sent"] += 1
+        self.send(self._emcy_msg)
+
+    # -- SDO ---------------------------------------------------------------------------------
+    def on_sdo(self, data: bytes) -> None:
+        if self.nmt_state == P.NmtState.STOPPED:
+            return  # CiA 301: only NMT and heartbeat in STOPPED
+        self.counters["sdo"] += 1
+        resp = self.sdo.handle(bytes(data))
+        if resp:
+            self._sdo_msg.data[:] = resp
+            self.send(self._sdo_msg)
+
+    # -- TPDO --------------------------------------------------------------------------------
+    def send_tpdo(self) -> None:
+        """Send the TPDO just packed into ``tpdo_msg`` (only OPERATIONAL; faults may drop/delay it)."""
+        if self.nmt_state != P.NmtState.OPERATIONAL or self.silent:
+            return
+        if self.drop_permille and self._rng.random() * 1000.0 < self.drop_permille:
+            self.counters["tpdo_dropped"] += 1
+            return
+        if self.late_s > 0.0:
+            self.counters["tpdo_late"] += 1
+            self.tx.send_later(_copy(self.tpdo_msg), self.late_s)
+            return
+        self.counters["tpdo_sent"] += 1
+        self.tx.send(self.tpdo_msg)
+
+
+def _copy(msg):
+    import can
+
+    return can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data), is_extended_id=False)
+
+
+class ValveNode(CanNode):
+    """CiA 408 servo valve: control word 0x6040 / status word 0x6041, spool setpoint 0x6300,
+    hold setpoint 0x6314; RPDO1 = control word + setpoint applied at the next SYNC; TPDO1 =
+    status + spool actual 0x6301 + Delta-P 0x2381; consumer of the master's heartbeat (0x1016).
+    """
+
+    role = "valve"
+
+    def __init__(self, node_id: int, tx: Transmitter, serial: int = 1, fault_seed: int = 0):
+        super().__init__(node_id, P.EDS_VALVE, tx, P.VALVE_TPDO, serial, fault_seed)
+        self.state = P.ValveState.DISABLED
+        self._cw_rx = P.CW_DISABLED      # latest received control word (RPDO or SDO)
+        self._sp_rx = 0                  # latest received spool setpoint [counts]
+        self._cw_prev = P.CW_DISABLED    # control word at the previous evaluation (edge of bit R)
+        self._hb_producer = 0
+        self._hb_timeout_s = 0.0
+        self._hb_last_t = 0.0
+        self._hb_monitoring = False
+        self.lost_master = False
+        s = self.store
+        s.on_read[(0x6041, 0)] = lambda: self.state.status_word
+        s.on_write[(0x6040, 0)] = self._sdo_control_word
+        s.on_write[(0x6300, 1)] = lambda v: setattr(self, "_sp_rx", v)
+        s.on_read[(0x6300, 1)] = lambda: self._sp_rx
+        s.on_write[(0x1016, 1)] = self._set_consumer
+
+    def _set_consumer(self, entry: int) -> None:
+        self._hb_producer = (entry >> 16) & 0x7F
+        self._hb_timeout_s = (entry & 0xFFFF) * 1e-3
+        self._hb_monitoring = False  # CiA 301: monitoring starts with the first heartbeat
+
+    def reset_communication(self) -> None:
+        self._set_consumer(self.store.values[(0x1016, 1)])
+
+    def reset_application(self) -> None:
+        super().reset_application()
+        self.state = P.ValveState.DISABLED
+        self._cw_rx = self._cw_prev = P.CW_DISABLED
+        self._sp_rx = 0
+        self.lost_master = False
+
+    def _sdo_control_word(self, cw: int) -> None:
+        # An SDO write is not synchronous: the state machine runs at once (start-up, fault reset).
+        self._cw_rx = cw
+        self._evaluate()
+
+    def _evaluate(self) -> None:
+        old = self.state
+        self.state = P.next_state(self.state, self._cw_rx, self._cw_prev)
+        self._cw_prev = self._cw_rx
+        if old is P.ValveState.FAULT and self.state is not P.ValveState.FAULT:
+            self.lost_master = False
+            self.emcy(P.EMCY_NO_ERROR, 0)  # error reset (CiA 301 7.2.7.1)
+
+    def on_state_change(self, old: int, new: int, now: float) -> None:
+        if old == P.NmtState.OPERATIONAL and self.state is not P.ValveState.FAULT:
+            # Without PDO communication the valve cannot be commanded: back to DISABLED.
+            self.state = P.ValveState.DISABLED
+            self._cw_rx = self._cw_prev = P.CW_DISABLED
+
+    # -- cyclic ------------------------------------------------------------------------------
+    def on_rpdo(self, msg) -> None:
+        if self.nmt_state != P.NmtState.OPERATIONAL:
+            return
+        if msg.dlc != P.VALVE_RPDO.size:
+            self.counters["bad_frames"] += 1
+            self.emcy(P.EMCY_PDO_LENGTH, P.ERROR_REGISTER_COMMUNICATION)
+            return
+        self._cw_rx, self._sp_rx = P.VALVE_RPDO.unpack_from(msg.data)
+
+    def valve_command_counts(self) -> int:
+        """At SYNC: run the state machine on the latest control word and return the spool
+        command [counts]: the RPDO setpoint when ACTIVE, else the hold setpoint 0x6314."""
+        self._evaluate()
+        if self.state is P.ValveState.ACTIVE:
+            return self._sp_rx
+        return self.store.values[(0x6314, 1)]
+
+    def pack_tpdo(self, spool_counts: int, dp_counts: int) -> None:
+        P.VALVE_TPDO.pack_into(self.tpdo_msg.data, 0, self.state.status_word, spool_counts, dp_counts)
+
+    # -- heartbeat consumer (CiA 301 7.2.8.3.2.2) --------------------------------------------
+    def on_heartbeat(self, producer: int, now: float) -> None:
+        if producer == self._hb_producer and self._hb_timeout_s > 0:
+            self._hb_last_t = now
+            self._hb_monitoring = True
+
+    def check_master(self, now: float) -> bool:
+        """True once when the master's heartbeat times out: the fault reaction to the hold setpoint."""
+        if not self._hb_monitoring or now - self._hb_last_t <= self._hb_timeout_s:
+            return False
+        self._hb_monitoring = False
+        if self.nmt_state != P.NmtState.OPERATIONAL:
+            return False
+        _log.warning("valve node %d: master heartbeat lost, fault reaction to hold", self.node_id)
+        self.state = P.fault(self.state)
+        self.lost_master = True
+        self.emcy(P.EMCY_HEARTBEAT, P.ERROR_REGISTER_GENERIC | P.ERROR_REGISTER_COMMUNICATION,
+                  bytes([self._hb_producer]))
+        behaviour = self.store.values[(0x1029, 1)]
+        old = self.nmt_state
+        if behaviour == 0:  # 0x1029: communication error -> pre-operational
+            self.nmt_state = P.NmtState.PRE_OPERATIONAL
+        elif behaviour == 2:
+            self.nmt_state = P.NmtState.STOPPED
+        if self.nmt_state != old:
+            self.send_heartbeat(now)
+        return True
+
+
+class SensorNode(CanNode):
+    """CiA 404 measuring device, one AI channel: process value 0x9130.1 (INT32) in TPDO1 on
+    every SYNC, value = count * 10^-0x6132.  Fault objects: stuck value, extra noise."""
+
+    def __init__(self, role: str, node_id: int, eds_path, encode: Callable[[float], int],
+                 tx: Transmitter, serial: int = 1, fault_seed: int = 0):
+        super().__init__(node_id, eds_path, tx, P.SENSOR_TPDO, serial, fault_seed)
+        self.role = role
+        self._encode = encode
+        self.counts = 0
+        self.stuck = False
+        self.noise_counts = 0
+        s = self.store
+        s.on_read[(0x9130, 1)] = lambda: self.counts
+        s.on_write[(P.OD_FAULTS, P.SENSOR_FAULT_SUB_STUCK)] = lambda v: setattr(self, "stuck", bool(v))
+        s.on_write[(P.OD_FAULTS, P.SENSOR_FAULT_SUB_NOISE_COUNTS)] = lambda v: setattr(self, "noise_counts", int(v))
+
+    def reset_application(self) -> None:
+        super().reset_application()
+        self.stuck, self.noise_counts = False, 0
+
+    def sample(self, value_si: float) -> None:
+        """Latch this SYNC's process value (the converter reading crossed into counts)."""
+        if self.stuck:
+            return  # a stuck converter keeps reporting its last value
+        c = self._encode(value_si)
+        if self.noise_counts:
+            c += round(self._rng.gauss(0.0, self.noise_counts))
+            c = max(P_INT32_MIN, min(P_INT32_MAX, c))
+        self.counts = c
+        P.SENSOR_TPDO.pack_into(self.tpdo_msg.data, 0, c)
+
+
+P_INT32_MIN, P_INT32_MAX = -(1 << 31), (1 << 31) - 1
