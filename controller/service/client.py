@@ -237,7 +237,8 @@ class TelemetrySubscriber:
 
     ``snapshot`` is the ``status`` reply after :meth:`sync`; :meth:`recv` skips messages with
     ``seq <= snapshot.pub_seq`` (already reflected in the snapshot).  ``gaps`` counts messages
-    lost between two received ones (only meaningful when subscribed to every topic).
+    lost between two received ones (counted only when subscribed to every topic, since ``seq``
+    runs across all topics).
     """
 
     def __init__(self, endpoint: str = P.DEFAULT_TELEMETRY_ENDPOINT,
@@ -247,6 +248,9 @@ class TelemetrySubscriber:
                  context: zmq.Context | None = None, _curve: _CurveClientKeys | None = None):
         self.endpoint = endpoint
         self.topics = tuple(topics)
+        self._wants_heartbeats = any(P.TOPIC_HEARTBEAT.startswith(t) for t in self.topics)
+        # seq counts every topic, so a jump means loss only when every topic is subscribed.
+        self._counts_gaps = all(any(t.startswith(s) for s in self.topics) for t in P.TOPICS)
         self._curve = _curve if _curve is not None else _curve_keys(curve_secret_key_path, curve_server_key)
         self._own_context = context is None
         self._context = context if context is not None else zmq.Context()
@@ -255,7 +259,9 @@ class TelemetrySubscriber:
         self._sock.maxmsgsize = P.MAX_TRANSPORT_BYTES
         if self._curve is not None:
             self._curve.apply(self._sock)
-        for t in self.topics:
+        # The heartbeat topic is always subscribed: sync() waits for the beat the server sends
+        # to each new subscription.  recv() hides heartbeats unless they were asked for.
+        for t in {*self.topics, P.TOPIC_HEARTBEAT}:
             self._sock.subscribe(t)
         self._sock.connect(endpoint)
         self._pending: list[P.PubMessage] = []
@@ -286,7 +292,9 @@ class TelemetrySubscriber:
                 return None
             if self.snapshot is not None and msg.seq <= self.snapshot.pub_seq:
                 continue
-            if self._last_seq is not None and msg.seq > self._last_seq + 1:
+            if msg.topic == P.TOPIC_HEARTBEAT and not self._wants_heartbeats:
+                continue
+            if self._counts_gaps and self._last_seq is not None and msg.seq > self._last_seq + 1:
                 self.gaps += msg.seq - self._last_seq - 1
             self._last_seq = msg.seq
             return msg

@@ -363,7 +363,7 @@ def _draw(out: TextIO, tty: bool, previous: int, lines: list[str]) -> int:
     """Redraw the block in place (ANSI: cursor up, clear line); plain lines when not a TTY."""
     if tty:
         if previous:
-            out.write(f"\x1b[{previous}F")
+            out.write(f"\x1b[{previous}F\x1b[J")  # up, then clear: the block may shrink
         out.write("".join(f"\x1b[2K{line}\n" for line in lines))
     else:
         out.write(" | ".join(" ".join(line.split()) for line in lines) + "\n")
