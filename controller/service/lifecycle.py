@@ -55,15 +55,40 @@ STATES_BY_CODE: dict[int, State] = {i: s for s, i in STATE_CODES.items()}
 MOVING = frozenset({State.RUNNING, State.STOPPING})
 
 
+#: Operator commands that change state: command -> (the one state it acts from, target).
+#: ``abort`` is not here: it goes to FAULT from any state.
+COMMAND_TRANSITIONS: dict[str, tuple[State, State]] = {
+    "arm": (State.IDLE, State.ARMED),
+    "disarm": (State.ARMED, State.IDLE),
+    "start": (State.ARMED, State.RUNNING),
+    "stop": (State.RUNNING, State.STOPPING),
+    "reset": (State.FAULT, State.IDLE),
+}
+
+
 class IllegalTransition(ValueError):
     """A transition not in :data:`TRANSITIONS` was requested; the state is unchanged."""
 
-    def __init__(self, current: State, requested: State):
+    def __init__(self, current: State, requested: State, command: str | None = None):
         self.current = current
         self.requested = requested
-        allowed = ", ".join(sorted(s.value for s in TRANSITIONS[current])) or "none"
-        super().__init__(f"cannot go from {current.value} to {requested.value} "
-                         f"(allowed from {current.value}: {allowed})")
+        self.command = command
+        if command is not None:
+            src = COMMAND_TRANSITIONS[command][0]
+            msg = f"{command} is possible only in {src.value} (state is {current.value})"
+        else:
+            allowed = ", ".join(sorted(s.value for s in TRANSITIONS[current])) or "none"
+            msg = (f"cannot go from {current.value} to {requested.value} "
+                   f"(allowed from {current.value}: {allowed})")
+        super().__init__(msg)
+
+
+def check_command(current: State, command: str) -> State:
+    """The target state of operator ``command`` from ``current``, or IllegalTransition."""
+    src, dst = COMMAND_TRANSITIONS[command]
+    if current is not src or dst not in TRANSITIONS[current]:
+        raise IllegalTransition(current, dst, command)
+    return dst
 
 
 class Lifecycle:
@@ -92,5 +117,5 @@ class Lifecycle:
         return current
 
 
-__all__ = ["State", "TRANSITIONS", "STATE_CODES", "STATES_BY_CODE", "MOVING", "Lifecycle",
+__all__ = ["State", "TRANSITIONS", "COMMAND_TRANSITIONS", "check_command", "STATE_CODES", "STATES_BY_CODE", "MOVING", "Lifecycle",
            "IllegalTransition"]

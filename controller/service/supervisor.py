@@ -218,6 +218,18 @@ class Supervisor:
         if not keep_latched:
             self.latched = 0
 
+    @property
+    def last_t_s(self) -> float:
+        """Time stamp of the last fresh sample [s] (-inf before the first)."""
+        return self._last_t_s
+
+    def begin_moving(self) -> None:
+        """Start of a run: restart the command-related checks (saturation, tracking, stuck)."""
+        self._ms_err = 0.0
+        self.tracking_rms_m_s2 = 0.0
+        self._sat_n = 0
+        self._stuck_n = [0, 0, 0]
+
     def blocking_causes(self) -> int:
         """Causes that still hold now and so forbid a reset (conditions, not events)."""
         return self.flags & ~int(EVENT_CAUSES)
@@ -253,7 +265,8 @@ class Supervisor:
             self._stale_n += 1
             if self._stale_n >= L.stale_cycles:
                 flags |= Cause.STALE
-            self.flags = flags | (self.flags & (Cause.STROKE | Cause.VELOCITY))
+            # No new information on the other conditions: they keep their last value.
+            self.flags = flags | (self.flags & ~Cause.STALE)
             return self._raise(self.flags, t_s, valve_cmd_v, a_ref_m_s2, sample)
         self._stale_n = 0
         self._last_seq = sample.seq
