@@ -71,13 +71,15 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
     """Error types that are the user's to fix: printed as one line, exit 2."""
-    types: list[type[BaseException]] = [UserError, FileNotFoundError, PermissionError]
+    types: list[type[BaseException]] = [UserError, FileNotFoundError, PermissionError, ValueError]
     for mod, names in (("controller.base", ("ControllerError",)),
                        ("plant_sim.params", ("ParamsError",)),
                        ("controller.motion.records", ("RecordError",)),
                        ("controller.motion.feasibility", ("InfeasibleRecord",)),
                        ("controller.service.config", ("ConfigError",)),
-                       ("drivers.base", ("DriverError",))):
+                       ("drivers.base", ("DriverError",)),
+                       ("controller.report", ("ReportError",)),
+                       ("controller.service.recorder", ("RecordingError",))):
         try:
             m = importlib.import_module(mod)
         except Exception:  # a module still missing or failing to import must not hide the error

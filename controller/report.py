@@ -1,0 +1,99 @@
+"""``shaketable report RECORDING.h5 --out DIR``: the campaign's metrics and figures for one run.
+
+Reads a run recording written by the service (controller.service.recorder), computes the
+same metrics as the campaign (:func:`controller.metrics.summarize`) over the RUNNING part of
+the run, and writes ``metrics.json``, ``report.md`` and PNG figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+ADAPTIVE = ("kp_disp_1_s2", "kp_vel_1_s", "ku")
+
+
+class ReportError(ValueError):
+    """The recording cannot be reported on (unreadable, empty, not a run recording)."""
+
+
+def load_run(path: Path) -> dict:
+    """The recording's channels restricted to the run (the cycles whose desired motion was played)."""
+    from controller.service.recorder import read_recording
+
+    if not path.exists():
+        raise ReportError(f"{path}: no such file")
+    try:
+        rec = read_recording(path)
+    except (OSError, KeyError) as exc:
+        raise ReportError(f"{path}: not a readable run recording ({exc})") from None
+    n = rec["t_s"].size
+    if n == 0:
+        raise ReportError(f"{path}: the recording holds no samples")
+    return rec
+
+
+def summarize_recording(rec: dict) -> dict:
+    from controller.metrics import summarize
+
+    dt_s = float(rec["attrs"].get("dt_s") or np.median(np.diff(rec["t_s"])))
+    m = summarize(rec["desired_acc_m_s2"], rec["acc_m_s2"], dt_s)
+    m.update(samples=int(rec["t_s"].size), duration_s=float(rec["t_s"].size * dt_s),
+             peak_disp_m=float(np.max(np.abs(rec["disp_m"]))),
+             peak_valve_cmd_v=float(np.max(np.abs(rec["valve_cmd_v"]))),
+             complete=bool(rec["attrs"].get("complete", False)),
+             end_reason=rec["attrs"].get("end_reason", "unknown"))
+    return m
+
+
+def write_report(path: Path, out: Path) -> dict:
+    """Write metrics.json, report.md and figures for recording ``path`` into ``out``."""
+    from controller import figures as F
+
+    rec = load_run(path)
+    metrics = summarize_recording(rec)
+    out.mkdir(parents=True, exist_ok=True)
+    a = rec["attrs"]
+    dt_s = float(a.get("dt_s") or np.median(np.diff(rec["t_s"])))
+    kind = a.get("controller_kind", "?")
+    title = f"{a.get('record_name', '?')}, {float(a.get('specimen_mass_kg', 0) or 0):.0f} kg, {kind}"
+    t = rec["t_s"] - rec["t_s"][0]
+    sig = rec["signals"]
+    gains = {k: sig[k] for k in ADAPTIVE if k in sig} if kind in ("mrac", "mrac+tvc") else None
+    tr = {"t_s": t, "desired_m_s2": rec["desired_acc_m_s2"], "acc_m_s2": rec["acc_m_s2"]}
+    figs = [F.run_overview(t, rec["desired_acc_m_s2"], rec["acc_m_s2"], rec["disp_m"], rec["valve_cmd_v"],
+                           title, out / "overview.png", gains),
+            F.spectra({kind: tr}, dt_s, title, out / "spectra.png"),
+            F.convergence({kind: tr}, dt_s, title, out / "convergence.png",
+                          {kind: metrics["convergence_s"]})]
+    if gains:
+        figs.append(F.adaptive_gains({"t_s": t, **gains}, title, out / "gains.png"))
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    lines = [f"# Run report: {title}", "", f"Recording: `{path}`", "",
+             f"- time-domain NRMS: **{metrics['nrms_time_pct']:.3f} %** (RMS error / max|desired|)",
+             f"- frequency-domain error: {metrics['freq_error']:.4g} g^2/Hz",
+             f"- peak error: {metrics['peak_error_pct']:.3f} %",
+             f"- convergence time: {metrics['convergence_s']:.2f} s",
+             f"- peak displacement: {1000 * metrics['peak_disp_m']:.1f} mm; peak valve command "
+             f"{metrics['peak_valve_cmd_v']:.2f} V",
+             f"- samples: {metrics['samples']} ({metrics['duration_s']:.1f} s); ended: {metrics['end_reason']}"
+             + ("" if metrics["complete"] else " (file did not end cleanly)"),
+             f"- git revision: {a.get('git_revision', 'unknown')}", ""]
+    lines += [f"![{p.stem}]({p.name})" for p in figs]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return metrics
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recording", type=Path, help="run recording (.h5) written by `shaketable serve`")
+    p.add_argument("--out", type=Path, required=True, help="output folder for report.md, metrics.json, PNGs")
+
+
+def run(args: argparse.Namespace) -> int:
+    m = write_report(args.recording, args.out)
+    print(f"NRMS {m['nrms_time_pct']:.3f} %, frequency error {m['freq_error']:.4g} g^2/Hz, "
+          f"peak error {m['peak_error_pct']:.2f} %; wrote {args.out}/report.md")
+    return 0
