@@ -39,7 +39,8 @@ def code_of(frame: bytes) -> P.ErrorCode:
 
 # -- requests ------------------------------------------------------------------------------
 VALID_ARGS = {
-    "load": {"record": "elcentro", "scale": 0.5, "controller": "mrac+tvc", "mass_kg": 7500},
+    "load": {"record": "elcentro", "scale": 0.5, "controller": "mrac+tvc", "mass_kg": 7500,
+             "desired_acc_m_s2": [0.0, 0.1], "name": "pulse"},
     "set_params": {"params": {"gamma_p": 0.5}},
 }
 
@@ -93,7 +94,8 @@ def test_integer_numbers_are_widened_to_float():
     (pack(req(cmd="launch")), P.ErrorCode.UNKNOWN_COMMAND),
     (pack(req(cmd="get-params")), P.ErrorCode.UNKNOWN_COMMAND),   # the wire spelling is get_params
     (pack(req(args={"x": 1})), P.ErrorCode.BAD_ARGS),
-    (pack(req(cmd="load", args={})), P.ErrorCode.BAD_ARGS),
+    (pack(req(cmd="load", args={"desired_acc_m_s2": 0.5})), P.ErrorCode.BAD_ARGS),
+    (pack(req(cmd="load", args={"desired_acc_m_s2": [0.0] * 7001})), P.ErrorCode.BAD_ARGS),
     (pack(req(cmd="load", args={"record": ""})), P.ErrorCode.BAD_ARGS),
     (pack(req(cmd="load", args={"record": 5})), P.ErrorCode.BAD_ARGS),
     (pack(req(cmd="load", args={"record": "x" * 300})), P.ErrorCode.BAD_ARGS),
@@ -181,7 +183,7 @@ def test_results_with_numpy_and_enums_are_sent_as_plain_values():
 
 def test_unencodable_or_oversize_result_becomes_an_error_reply_with_the_same_id():
     r = P.decode_reply(P.encode_reply(P.make_reply(RID, "IDLE", 0, {"x": object()})))
-    assert (r.ok, r.id, r.error_code) == (False, RID, "internal")
+    assert (r.ok, r.id, r.error_code) == (False, RID, "internal_error")
     r = P.decode_reply(P.encode_reply(P.make_reply(RID, "IDLE", 0, {"x": "y" * P.MAX_FRAME_BYTES})))
     assert (r.ok, r.id, r.error_code) == (False, RID, "oversize")
 
@@ -200,6 +202,14 @@ def test_malformed_replies_are_rejected_by_the_client(msg):
 
 
 # -- published messages --------------------------------------------------------------------
+def test_event_topics_name_the_event():
+    assert P.event_topic({"event": "safety_trip"}) == b"event.safety_trip"
+    assert P.event_topic({"event": "Bad Name!"}) == P.event_topic({}) == b"event"
+    P.encode_pub(b"event.safety_trip", 1, 0.0, {})
+    with pytest.raises(ValueError):
+        P.encode_pub(b"eventual", 1, 0.0, {})
+
+
 def test_pub_round_trip_and_validation():
     frames = P.encode_pub(P.TOPIC_TELEMETRY, 9, 12.5, {"t_s": np.float32(0.5), "state": _Color.RED})
     m = P.decode_pub(frames)

@@ -59,7 +59,7 @@ class FakeCore:
     def _go(self, new: State) -> None:
         old, self.state = self.state, new
         if self.on_event is not None:
-            self.on_event({"kind": "state", "from": old.name, "state": new.name})
+            self.on_event({"event": "state_changed", "from": old.value, "to": new.value, "why": "operator"})
 
     def _need(self, *states: State, cmd: str) -> None:
         if self.state not in states:
@@ -73,10 +73,13 @@ class FakeCore:
         self.executed[command] += 1
         if command == "ping":
             return {"pong": True}
-        if command == "status":
-            return {"state": self.state.name, "loaded": self.loaded or {},
-                    "timing": {"period_p50_us": 1000.2, "period_p99_us": 1012.7, "overruns": 0},
-                    "last_trip": self.last_trip}
+        if command == "status":      # the shape of ServiceCore.status(), abridged
+            return {"state": self.state.value, "uptime_s": 75.0, "rate_hz": 1000, "clock": "timer",
+                    "loop_alive": True, "loaded": self.loaded, "run": None, "last_run": None,
+                    "timing": {"period": {"p50_us": 1000.2, "p99_us": 1012.7, "max_us": 1100.0, "n": 5000},
+                               "overruns": 0, "cycles": 5000},
+                    "safety": {"flags": [], "latched": [self.last_trip["cause"]] if self.last_trip else [],
+                               "hydraulics_off": False, "trips": [self.last_trip] if self.last_trip else []}}
         if command == "arm":
             self._need(State.IDLE, cmd=command)
             self._go(State.ARMED)
@@ -91,7 +94,7 @@ class FakeCore:
             self.loaded = {"record": args["record"], "scale": args.get("scale", 1.0),
                            "controller": args.get("controller", "mrac+tvc"),
                            "mass_kg": args.get("mass_kg", 0.0)}
-            return {"loaded": self.loaded}
+            return {"state": self.state.value, **self.loaded, "duration_s": 40.0}
         elif command == "start":
             self._need(State.ARMED, cmd=command)
             if self.loaded is None:
@@ -101,7 +104,8 @@ class FakeCore:
             self._need(State.RUNNING, cmd=command)
             self._go(State.STOPPING)
         elif command == "abort":
-            self.last_trip = {"cause": "OPERATOR_ABORT", "t_s": 1.5}
+            self.last_trip = {"cause": "operator_abort", "tier": "INTERLOCK", "t_s": 1.5, "cycle": 1500,
+                              "message": "operator abort"}
             self._go(State.FAULT)
         elif command == "reset":
             self._need(State.FAULT, cmd=command)
@@ -272,14 +276,14 @@ def test_not_loaded_and_refused_while_running(client, core):
 def test_a_core_bug_is_an_internal_error_and_the_server_lives(client, core):
     core.fail_next = ZeroDivisionError("oops")
     reply = client.call("arm")
-    assert (reply.ok, reply.error_code, reply.state) == (False, "internal", "IDLE")
+    assert (reply.ok, reply.error_code, reply.state) == (False, "internal_error", "IDLE")
     assert "ZeroDivisionError" in reply.error_message
     assert client.call("arm").ok
 
 
 def test_bad_arguments_are_caught_before_sending(client, core):
     with pytest.raises(P.ProtocolError) as info:
-        client.call("load", scale=2.0)
+        client.call("load", record="kobe", scale=20.0)
     assert info.value.code == P.ErrorCode.BAD_ARGS
     with pytest.raises(P.ProtocolError):
         client.call("launch")
@@ -357,7 +361,7 @@ def _barrage(rng: random.Random, n: int):
             yield [b""], {E.BAD_FRAME}
         elif kind == 8:
             args = rng.choice([{"record": 5}, {"record": "kobe", "scale": -1}, {"record": "kobe", "x": 1},
-                               {"scale": 1.0}, {"record": "kobe", "mass_kg": float("nan")}])
+                               {"desired_acc_m_s2": "0.5"}, {"record": "kobe", "mass_kg": float("nan")}])
             yield [msgpack.packb(dict(good, cmd="load", args=args))], {E.BAD_ARGS}
         else:
             field = rng.choice(["v", "id", "cmd", "args"])
@@ -532,10 +536,10 @@ def test_telemetry_and_events_reach_a_subscriber_in_order(server, core, client):
                 continue
             if m.topic == P.TOPIC_TELEMETRY:
                 samples.append(m.data["t_s"])
-            elif m.topic == P.TOPIC_EVENT:
+            elif m.topic == b"event.state_changed":
                 events.append(m.data)
         assert samples == [k * 0.01 for k in range(50)]
-        assert events[0] == {"kind": "state", "from": "IDLE", "state": "ARMED"}
+        assert events[0] == {"event": "state_changed", "from": "IDLE", "to": "ARMED", "why": "operator"}
         assert sub.gaps == 0
     assert server.queue_drops() == {"events": 0, "telemetry": 0}
 
@@ -554,19 +558,19 @@ def test_late_joiner_skips_what_the_snapshot_already_holds(core, ctx):
             sub = TelemetrySubscriber(srv.telemetry_endpoint, context=ctx)
             try:
                 assert sub._recv_raw(2.0) is not None       # the subscription is live
-                srv.on_event({"kind": "trip", "n": 1})        # before the snapshot: received ...
+                srv.on_event({"event": "safety_trip", "n": 1})  # before the snapshot: received ...
                 assert wait_until(lambda: srv.stats.published >= 3)
                 snap = sub.sync(c)
-                srv.on_event({"kind": "trip", "n": 2})        # after the snapshot
+                srv.on_event({"event": "safety_trip", "n": 2})  # after the snapshot
                 first = sub.recv(2.0)
-                while first is not None and first.topic != P.TOPIC_EVENT:
+                while first is not None and first.topic != b"event.safety_trip":
                     first = sub.recv(2.0)
             finally:
                 sub.close()
     finally:
         stop_server(srv)
     assert snap.ok and first is not None
-    assert first.data == {"kind": "trip", "n": 2}         # ... but skipped as already in the snapshot
+    assert first.data == {"event": "safety_trip", "n": 2}  # ... but skipped as already in the snapshot
     assert first.seq > snap.pub_seq
 
 
@@ -680,25 +684,32 @@ def ctl(capsys, *argv) -> tuple[int, str, str]:
 
 def test_ctl_status_is_readable(server, core, capsys):
     core.state = State.ARMED
-    core.loaded = {"record": "elcentro", "scale": 0.5, "controller": "mrac+tvc", "mass_kg": 7500.0}
-    core.last_trip = {"cause": "TRACKING", "t_s": 12.25}
+    core.loaded = {"record": "elcentro", "controller": "mrac+tvc", "scale": 0.5, "mass_kg": 7500.0,
+                   "n_samples": 40000, "peak_acc_m_s2": 3.4123}
+    core.last_trip = {"cause": "tracking", "tier": "PROGRAM_STOP", "t_s": 12.25, "cycle": 12250,
+                      "message": "RMS tracking error 5.1 m/s^2"}
     code, out, err = ctl(capsys, "status", "--endpoint", server.command_endpoint)
     assert code == 0 and err == ""
-    lines = out.splitlines()
-    assert lines[0] == "state  ARMED"
-    assert "loaded:" in lines and "timing:" in lines and "last trip:" in lines
-    assert any(line.split() == ["record", "elcentro"] for line in lines)
-    assert any(line.split() == ["mass_kg", "7500"] for line in lines)
-    assert any(line.split() == ["period_p99_us", "1013"] for line in lines)
-    assert any(line.split() == ["cause", "TRACKING"] for line in lines)
-    assert "{" not in out and "Reply(" not in out
+    assert out.splitlines() == [
+        "state        ARMED, up 1:15 min, 1000 Hz, clock timer",
+        "loaded       elcentro x0.5, controller mrac+tvc, specimen 7500 kg, 40000 samples, peak 3.412 m/s^2",
+        "timing       period p50 1000 / p99 1013 / max 1100 us",
+        "             overruns 0, cycles 5000",
+        "safety       flags none; latched tracking",
+        "last trip    tracking (PROGRAM_STOP) at t = 12.25 s, cycle 12250: RMS tracking error 5.1 m/s^2",
+    ]
+    core.loaded = core.last_trip = None
+    code, out, _ = ctl(capsys, "status", "--endpoint", server.command_endpoint, "--full")
+    assert "loaded       nothing" in out and "last trip    none" in out
+    assert "all fields:" in out and "{" not in out and "Reply(" not in out
 
 
 def test_ctl_commands_and_their_exit_codes(server, core, capsys):
     ep = ("--endpoint", server.command_endpoint)
     code, out, _ = ctl(capsys, "load", *ep, "--record", "kobe", "--scale", "0.8", "--mass", "5000",
                        "--controller", "mrac")
-    assert code == 0 and out.startswith("load: ok; state IDLE")
+    assert code == 0 and out.splitlines()[:2] == [
+        "load: ok; state IDLE", "  kobe x0.8, controller mrac, specimen 5000 kg"]
     assert core.calls[-1] == ("load", {"record": "kobe", "scale": 0.8, "mass_kg": 5000.0, "controller": "mrac"})
     assert ctl(capsys, "arm", *ep)[:2] == (0, "arm: ok; state ARMED\n")
     code, out, err = ctl(capsys, "arm", *ep)
@@ -706,6 +717,7 @@ def test_ctl_commands_and_their_exit_codes(server, core, capsys):
     assert "illegal_transition" in err and "state ARMED" in err
     code, out, _ = ctl(capsys, "set-params", *ep, "gamma_p=0.25")
     assert code == 0 and core.params["gamma_p"] == 0.25
+    assert out.splitlines() == ["set_params: ok; state ARMED", "  gamma_p  0.25"]
     code, out, _ = ctl(capsys, "get-params", *ep, "gamma_p")
     assert code == 0 and out.split() == ["gamma_p", "0.25"]
     code, _, err = ctl(capsys, "load", *ep, "--record", "kobe", "--scale", "50")
@@ -731,8 +743,9 @@ def test_ctl_watch_shows_live_values(server, core, capsys):
     def loop_thread():
         k = 0
         while not stop.is_set():
-            server.on_telemetry({"state": "RUNNING", "t_s": 3.5, "acc_des_m_s2": 1.25, "acc_meas_m_s2": 1.0,
-                                 "disp_m": 0.0123, "valve_cmd_v": -2.5, "gains": {"kp1": 0.75}})
+            server.on_telemetry({"state": "RUNNING", "t_s": 3.5, "k": 350, "n_samples": 1000,
+                                 "acc_des_m_s2": 1.25, "acc_meas_m_s2": 1.0, "disp_m": 0.0123,
+                                 "valve_cmd_v": -2.5, "gains": {"kp1": 0.75}, "safety_latched": ["tracking"]})
             k += 1
             time.sleep(0.01)
     t = threading.Thread(target=loop_thread)
@@ -745,8 +758,9 @@ def test_ctl_watch_shows_live_values(server, core, capsys):
         t.join()
     assert code == 0 and err == ""
     last = out.splitlines()[-1]          # not a TTY: one plain line per refresh
-    for text in ("state RUNNING", "time 3.5 s", "acc desired 1.25 m/s^2", "acc measured 1 m/s^2",
-                 "acc error -0.25 m/s^2", "displacement 0.0123 m", "valve command -2.5 V", "kp1=0.75"):
+    for text in ("state RUNNING", "time 3.5 s sample 350/1000", "acc desired 1.25 m/s^2",
+                 "acc measured 1 m/s^2", "acc error -0.25 m/s^2", "displacement 0.0123 m",
+                 "valve cmd -2.5 V", "gains kp1=0.75", "latched tracking"):
         assert text in last, (text, last)
     assert "\x1b[" not in out
     assert core.executed["ping"] >= 1     # the keepalive

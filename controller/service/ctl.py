@@ -47,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     sub = parser.add_subparsers(dest="action", metavar="ACTION")
     sub.required = True
-    sub.add_parser("status", parents=[common], help="state, loaded record, timing, last trip")
+    p = sub.add_parser("status", parents=[common], help="state, loaded record, timing, last trip")
+    p.add_argument("--full", action="store_true", help="also list every field the service reports")
     for name, help_ in (("ping", "check the service answers"),
                         ("arm", "IDLE -> ARMED (valve enabled at hold)"),
                         ("disarm", "ARMED -> IDLE (valve disabled)"),
@@ -62,8 +63,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default=None, help="tvc-paper, tvc-tuned, mrac or mrac+tvc")
     p.add_argument("--mass", type=float, default=None, metavar="KG", dest="mass_kg", help="specimen mass [kg]")
     p = sub.add_parser("get-params", parents=[common], help="show controller and loop parameters")
-    p.add_argument("names", nargs="*", help="show only these (default: all)")
-    p = sub.add_parser("set-params", parents=[common], help="change parameters: NAME=VALUE ...")
+    p.add_argument("names", nargs="*", help="show only these: section.key or a whole section (default: all)")
+    p.add_argument("--full", action="store_true", help="also show the derived safety limits")
+    p = sub.add_parser("set-params", parents=[common],
+                       help="change parameters: section.key=VALUE ... (names as get-params shows them)")
     p.add_argument("assignments", nargs="+", metavar="NAME=VALUE")
     p = sub.add_parser("watch", parents=[common], help="live state and signals, updated in place")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
@@ -109,7 +112,8 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
         client.close()
     if not reply.ok:
         return fail(EXIT_REFUSED, f"refused: {reply.error_message} [{reply.error_code}; state {reply.state}]")
-    print(format_reply(cmd, reply, names=getattr(args, "names", None)), file=out)
+    print(format_reply(cmd, reply, names=getattr(args, "names", None), full=getattr(args, "full", False),
+                       assigned=cmd_args.get("params") if cmd == "set_params" else None), file=out)
     return EXIT_OK
 
 
@@ -180,7 +184,9 @@ def fmt_value(v: Any) -> str:
     if isinstance(v, bool):
         return "yes" if v else "no"
     if isinstance(v, float):
-        if not math.isfinite(v):
+        if math.isnan(v):
+            return "-"
+        if math.isinf(v):
             return str(v)
         return f"{v:.4g}" if v != 0 else "0"
     if isinstance(v, (list, tuple)):
@@ -206,88 +212,226 @@ def render_map(d: dict[str, Any], indent: int = 0) -> list[str]:
     return lines
 
 
-# Status keys shown first, in this order, under these headings; everything else follows.
-_STATUS_ORDER = ("loaded", "run", "timing", "last_trip", "trip")
+_LABEL = 13     # width of the label column of status and watch
 
 
-def format_status(reply: P.Reply) -> str:
-    """The ``status`` reply as a short report: state first, then loaded record/controller,
-    run progress, timing statistics, the last trip, then anything else the core reports."""
-    result = dict(reply.result or {})
-    result.pop("state", None)
-    lines = [f"state  {reply.state}"]
-    simple = {k: v for k, v in result.items() if not isinstance(v, dict)}
-    if simple:
-        lines.extend(render_map(simple))
-    keys = [k for k in _STATUS_ORDER if isinstance(result.get(k), dict)]
-    keys += [k for k, v in result.items() if isinstance(v, dict) and k not in keys]
-    for k in keys:
-        lines.append(f"{k.replace('_', ' ')}:")
-        lines.extend(render_map(result[k], 2) if result[k] else ["  -"])
-    for k in ("last_trip", "trip"):
-        if k in result and result[k] is None:
-            lines.append(f"{k.replace('_', ' ')}  none")
+def _row(label: str, text: str) -> str:
+    return f"{label:<{_LABEL}}{text}"
+
+
+def _duration(t_s: Any) -> str:
+    if not isinstance(t_s, (int, float)) or not math.isfinite(t_s):
+        return "-"
+    t = int(t_s)
+    return f"{t // 3600}:{t // 60 % 60:02d}:{t % 60:02d}" if t >= 3600 else \
+        (f"{t // 60}:{t % 60:02d} min" if t >= 60 else f"{t_s:.1f} s")
+
+
+def _loaded_text(ld: Any) -> str:
+    if not isinstance(ld, dict) or not ld:
+        return "nothing (use `shaketable ctl load --record ...`)"
+    parts = [f"{ld.get('record', '?')}"]
+    if "scale" in ld:
+        parts[0] += f" x{fmt_value(ld['scale'])}"
+    if "controller" in ld:
+        parts.append(f"controller {ld['controller']}")
+    if "mass_kg" in ld:
+        parts.append(f"specimen {fmt_value(ld['mass_kg'])} kg")
+    if "n_samples" in ld:
+        parts.append(f"{ld['n_samples']} samples")
+    if "peak_acc_m_s2" in ld:
+        parts.append(f"peak {fmt_value(ld['peak_acc_m_s2'])} m/s^2")
+    return ", ".join(parts)
+
+
+def _run_text(run: Any) -> str | None:
+    if not isinstance(run, dict) or not run:
+        return None
+    k, n = run.get("k"), run.get("n_samples")
+    text = str(run.get("run_id", "run"))
+    if isinstance(k, int) and isinstance(n, int) and n > 0:
+        text += f"  sample {k}/{n} ({100.0 * k / n:.0f} %)"
+    if run.get("recording"):
+        text += f"  -> {run['recording']}"
+    return text
+
+
+def _last_run_text(run: Any) -> str | None:
+    if not isinstance(run, dict) or not run:
+        return None
+    text = f"{run.get('run_id', 'run')} {run.get('end_reason') or 'ended'}"
+    if run.get("n_samples") is not None:
+        text += f", {run['n_samples']} samples"
+    if run.get("recording"):
+        text += f" -> {run['recording']}"
+    return text
+
+
+def _stats_text(name: str, st: Any) -> str | None:
+    if not isinstance(st, dict):
+        return None
+    return (f"{name} p50 {fmt_value(st.get('p50_us'))} / p99 {fmt_value(st.get('p99_us'))} / "
+            f"max {fmt_value(st.get('max_us'))} us")
+
+
+def _trip_text(trip: Any) -> str:
+    if not isinstance(trip, dict) or not trip:
+        return "none"
+    text = str(trip.get("cause", "?"))
+    if trip.get("tier"):
+        text += f" ({trip['tier']})"
+    if isinstance(trip.get("t_s"), (int, float)):
+        text += f" at t = {fmt_value(float(trip['t_s']))} s"
+    if trip.get("cycle") is not None:
+        text += f", cycle {trip['cycle']}"
+    if trip.get("message"):
+        text += f": {trip['message']}"
+    return text
+
+
+def _names(v: Any) -> str:
+    return ", ".join(map(str, v)) if isinstance(v, (list, tuple)) and v else "none"
+
+
+def format_status(reply: P.Reply, full: bool = False) -> str:
+    """The ``status`` reply as a short report: state, loaded record and controller, run
+    progress, timing statistics, safety and the last trip; ``full`` appends every field."""
+    r = dict(reply.result or {})
+    head = [reply.state]
+    if isinstance(r.get("uptime_s"), (int, float)):
+        head.append(f"up {_duration(r['uptime_s'])}")
+    if r.get("rate_hz"):
+        head.append(f"{r['rate_hz']} Hz")
+    if r.get("clock"):
+        head.append(f"clock {r['clock']}")
+    lines = [_row("state", ", ".join(head))]
+    if r.get("loop_alive") is False:
+        lines.append(_row("LOOP", f"not running: {r.get('loop_crashed') or 'stopped'}"))
+    lines.append(_row("loaded", _loaded_text(r.get("loaded"))))
+    for label, text in (("run", _run_text(r.get("run"))), ("last run", _last_run_text(r.get("last_run")))):
+        if text:
+            lines.append(_row(label, text))
+    timing = r.get("timing")
+    if isinstance(timing, dict):
+        rows = [t for t in (_stats_text("period", timing.get("period")),
+                            _stats_text("wake latency", timing.get("wake_latency")),
+                            _stats_text("compute", timing.get("compute"))) if t]
+        over = [f"{k.replace('_', ' ')} {timing[k]}" for k in ("overruns", "worst_consecutive_overruns", "cycles")
+                if k in timing]
+        if over:
+            rows.append(", ".join(over))
+        rows += [f"{k} {fmt_value(v)}" for k, v in timing.items()
+                 if k not in ("period", "wake_latency", "compute", "overruns", "consecutive_overruns",
+                              "worst_consecutive_overruns", "cycles") and not isinstance(v, dict)]
+        for i, text in enumerate(rows):
+            lines.append(_row("timing" if i == 0 else "", text))
+    safety = r.get("safety") if isinstance(r.get("safety"), dict) else {}
+    if safety:
+        text = f"flags {_names(safety.get('flags'))}; latched {_names(safety.get('latched'))}"
+        if safety.get("hydraulics_off"):
+            text += "; HYDRAULICS OFF"
+        lines.append(_row("safety", text))
+    trips = safety.get("trips") if isinstance(safety.get("trips"), list) else None
+    last_trip = trips[-1] if trips else r.get("last_trip")
+    lines.append(_row("last trip", _trip_text(last_trip)))
+    if r.get("heartbeat_timeout_s"):
+        lines.append(_row("heartbeat", f"a run stops after {fmt_value(r['heartbeat_timeout_s'])} s "
+                                       f"without operator traffic"))
+    for w in r.get("rt_warnings") or ():
+        lines.append(_row("warning", str(w)))
+    if full:
+        lines.append("all fields:")
+        lines.extend(render_map(r, 2))
     return "\n".join(lines)
 
 
-def format_reply(cmd: str, reply: P.Reply, names: list[str] | None = None) -> str:
+def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"mrac": {"gamma": 1}}`` -> ``{"mrac.gamma": 1}``: the names set-params takes."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _select(flat: dict[str, Any], names: list[str] | None) -> dict[str, Any]:
+    """Entries named exactly, or by their section prefix (``mrac`` selects ``mrac.*``)."""
+    if not names:
+        return flat
+    return {k: v for k, v in flat.items() if any(k == n or k.startswith(n + ".") for n in names)}
+
+
+def format_reply(cmd: str, reply: P.Reply, names: list[str] | None = None, full: bool = False,
+                 assigned: dict[str, Any] | None = None) -> str:
     """The text printed for a successful command."""
     if cmd == "status":
-        return format_status(reply)
+        return format_status(reply, full)
     result = dict(reply.result or {})
-    if cmd == "get_params":
-        params = result.get("params", result)
-        if names:
-            missing = [n for n in names if n not in params]
-            params = {n: params[n] for n in names if n in params}
-            if missing:
-                params["(unknown)"] = ", ".join(missing)
-        return "\n".join(render_map(params)) if params else "(no parameters)"
+    result.pop("state", None)
     if cmd == "ping":
         return f"service answered; state {reply.state}"
+    if cmd == "get_params":
+        params = result.get("params", result)
+        flat = _select(flatten(params) if isinstance(params, dict) else {}, names)
+        lines = []
+        if result.get("controller") and not names:
+            loaded = result.get("loaded_controller")
+            lines.append(f"controller {result['controller']}" + (f" (loaded: {loaded})" if loaded else ""))
+        lines.extend(render_map(flat) if flat else ["(no parameters" + (" of that name)" if names else ")")])
+        if full and isinstance(result.get("safety_limits"), dict):
+            lines.append("safety limits:")
+            lines.extend(render_map(result["safety_limits"], 2))
+        return "\n".join(lines)
     lines = [f"{cmd}: ok; state {reply.state}"]
-    result.pop("state", None)
-    if result:
+    if cmd == "set_params" and isinstance(result.get("params"), dict):
+        flat = flatten(result["params"])
+        lines.extend(render_map(_select(flat, list(flatten(assigned or {}))) or flat, 2))
+    elif cmd == "load":
+        lines.append("  " + _loaded_text(result))
+        if isinstance(result.get("duration_s"), (int, float)):
+            lines.append(f"  duration {_duration(result['duration_s'])}")
+    elif result:
         lines.extend(render_map(result, 2))
     return "\n".join(lines)
 
 
 # -- watch ---------------------------------------------------------------------------------
-_WATCH_ROWS = (
-    ("state", "state", ""),
-    ("t_s", "time", "s"),
-    ("acc_des_m_s2", "acc desired", "m/s^2"),
-    ("acc_meas_m_s2", "acc measured", "m/s^2"),
-    ("disp_m", "displacement", "m"),
-    ("valve_cmd_v", "valve command", "V"),
-)
+def _num(v: Any, unit: str = "", width: int = 10) -> str:
+    text = fmt_value(float(v)) if isinstance(v, (int, float)) and not isinstance(v, bool) else "-"
+    return f"{text:>{width}} {unit}".rstrip()
 
 
 def format_watch(data: dict[str, Any], state: str, age_s: float | None, note: str = "") -> list[str]:
-    """The lines of the live block: state, time, desired vs measured acceleration,
-    displacement, valve command, adaptive gains; then any other numeric fields."""
-    data_in = data
-    data = dict(data)
-    data.setdefault("state", state)
-    lines = []
-    for key, label, unit in _WATCH_ROWS:
-        v = data.pop(key, None)
-        text = fmt_value(v) if v is not None else "-"
-        lines.append(f"{label:<14} {text:>12} {unit}".rstrip())
-    a_des, a_meas = data_in.get("acc_des_m_s2"), data_in.get("acc_meas_m_s2")
-    if isinstance(a_des, (int, float)) and isinstance(a_meas, (int, float)):
-        lines.insert(4, f"{'acc error':<14} {fmt_value(float(a_meas - a_des)):>12} m/s^2")
-    gains = data.pop("gains", None)
-    if isinstance(gains, dict) and gains:
-        lines.append("gains          " + "  ".join(f"{k}={fmt_value(v)}" for k, v in gains.items()))
-    else:
-        lines.append("gains          -")
-    extra = {k: v for k, v in data.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-    if extra:
-        lines.append("other          " + "  ".join(f"{k}={fmt_value(v)}" for k, v in extra.items()))
-    lines.append(("telemetry      " + (f"{age_s:.1f} s ago" if age_s is not None else "none yet")
-                  + (f"   {note}" if note else "")))
-    return lines
+    """The live block, always the same lines: state, time and progress, desired vs measured
+    acceleration and their difference, displacement, valve command, adaptive gains, safety."""
+    d = data
+    k, n = d.get("k"), d.get("n_samples")
+    progress = f"   sample {k}/{n}" if isinstance(k, int) and isinstance(n, int) and n > 0 else ""
+    a_des, a_meas = d.get("acc_des_m_s2"), d.get("acc_meas_m_s2")
+    err = (a_meas - a_des) if all(isinstance(x, (int, float)) for x in (a_des, a_meas)) else None
+    gains = d.get("gains")
+    gains_text = "  ".join(f"{g}={fmt_value(v)}" for g, v in gains.items()) \
+        if isinstance(gains, dict) and gains else "-"
+    safety = f"flags {_names(d.get('safety_flags'))}; latched {_names(d.get('safety_latched'))}"
+    if d.get("overruns"):
+        safety += f"; overruns {d['overruns']}"
+    telemetry = f"{age_s:.1f} s ago" if age_s is not None else "none yet"
+    return [
+        _row("state", str(d.get("state", state))),
+        _row("time", _num(d.get("t_s"), "s") + progress),
+        _row("acc desired", _num(a_des, "m/s^2")),
+        _row("acc measured", _num(a_meas, "m/s^2")),
+        _row("acc error", _num(err, "m/s^2")),
+        _row("displacement", _num(d.get("disp_m"), "m")),
+        _row("valve cmd", _num(d.get("valve_cmd_v"), "V")),
+        _row("ref scale", _num(d.get("ref_scale"))),
+        _row("gains", gains_text),
+        _row("safety", safety),
+        _row("telemetry", telemetry + (f"   {note}" if note else "")),
+    ]
 
 
 def _watch(args: argparse.Namespace, client, telemetry_endpoint: str, out: TextIO) -> int:
@@ -325,8 +469,8 @@ def _watch(args: argparse.Namespace, client, telemetry_endpoint: str, out: TextI
                     state = str(msg.data.get("state", state))
                 elif msg.topic == P.TOPIC_HEARTBEAT:
                     state = str(msg.data.get("state", state))
-                elif msg.topic == P.TOPIC_EVENT:
-                    state = str(msg.data.get("state", state))
+                elif msg.topic.startswith(P.TOPIC_EVENT):
+                    state = str(msg.data.get("to", state)) if msg.data.get("event") == "state_changed" else state
                     block_lines = _print_above(out, tty, block_lines, format_event(msg))
             if pinger is not None and now >= next_ping:
                 next_ping = now + args.keepalive
@@ -354,7 +498,7 @@ def _watch(args: argparse.Namespace, client, telemetry_endpoint: str, out: TextI
 
 def format_event(msg: P.PubMessage) -> str:
     d = dict(msg.data)
-    kind = d.pop("kind", d.pop("event", "event"))
+    kind = d.pop("event", msg.topic.decode(errors="replace"))
     stamp = time.strftime("%H:%M:%S", time.localtime(msg.time_s))
     return f"[{stamp}] {kind}: " + "  ".join(f"{k}={fmt_value(v)}" for k, v in d.items())
 

@@ -45,7 +45,8 @@ DEFAULT_COMMAND_ENDPOINT = "tcp://127.0.0.1:5555"
 DEFAULT_TELEMETRY_ENDPOINT = "tcp://127.0.0.1:5556"
 
 TOPIC_TELEMETRY = b"telemetry"   # decimated loop state, 50-100 Hz while the service runs
-TOPIC_EVENT = b"event"           # state changes, trips, run start/end: never decimated
+TOPIC_EVENT = b"event"           # state changes, trips, run start/end: never decimated;
+                                 # sent as event.<name>, so b"event" subscribes to all
 TOPIC_HEARTBEAT = b"heartbeat"   # service alive + state, once per heartbeat interval
 TOPICS = (TOPIC_TELEMETRY, TOPIC_EVENT, TOPIC_HEARTBEAT)
 
@@ -56,7 +57,8 @@ MAX_TEXT_CHARS = 512              # error messages and free-text arguments are c
 
 class ErrorCode(enum.StrEnum):
     """Every error code a reply can carry.  The first group is the protocol's own; the second
-    is the service core's refusals (``CommandError.code``), passed through unchanged."""
+    is the service core's refusals (``CommandError.code``), passed through unchanged (a code
+    the core adds later reaches the client as it is, so clients must accept any string)."""
 
     # -- envelope: the message could not be read as a valid request -----------------------
     BAD_FRAME = "bad_frame"                  # wrong number of frames / empty frame
@@ -71,12 +73,17 @@ class ErrorCode(enum.StrEnum):
     UNKNOWN_COMMAND = "unknown_command"      # cmd not in COMMANDS
     BAD_ARGS = "bad_args"                    # an argument missing, unknown, mistyped or out of range
     DUPLICATE_ID = "duplicate_id"            # an id already used for a *different* request
-    # -- the service core's refusals (state unchanged) -------------------------------------
-    ILLEGAL_TRANSITION = "illegal_transition"
-    NOT_LOADED = "not_loaded"
-    REFUSED_WHILE_RUNNING = "refused_while_running"
+    # -- the service core's refusals (ServiceCore's CommandError codes; state unchanged) ---
+    ILLEGAL_TRANSITION = "illegal_transition"        # not allowed in the current state
+    NOT_LOADED = "not_loaded"                        # start without a loaded motion
+    REFUSED_WHILE_RUNNING = "refused_while_running"  # load / set_params while moving
+    INFEASIBLE = "infeasible"                        # record beyond stroke, velocity or force
+    CAUSE_PRESENT = "cause_present"                  # reset while the trip's cause persists
+    LOOP_UNRESPONSIVE = "loop_unresponsive"          # the loop did not apply the command in time
+    LOOP_DEAD = "loop_dead"                          # the control loop thread has stopped
+    RECORDING_FAILED = "recording_failed"            # the run's recording could not be created
     # -- the service failed while executing an accepted command ----------------------------
-    INTERNAL = "internal"
+    INTERNAL_ERROR = "internal_error"
 
 
 class ProtocolError(ValueError):
@@ -187,9 +194,14 @@ COMMANDS: dict[str, Command] = {c.name: c for c in (
             doc="snapshot: state, loaded record/controller, timing statistics, last trip"),
     Command("arm", doc="IDLE -> ARMED: enable the valve at hold, sensors live, nothing moves"),
     Command("disarm", doc="ARMED -> IDLE: valve disabled"),
-    Command("load", doc="load a ground motion and a controller (IDLE or ARMED)", args=(
-        Arg("record", str, required=True, max_len=256,
+    Command("load", doc="load a ground motion and a controller (IDLE or ARMED); exactly one of "
+                        "record or desired_acc_m_s2", args=(
+        Arg("record", str, max_len=256,
             doc="manifest name (elcentro, kobe, nacc1, ...) or a record file path on the service host"),
+        Arg("desired_acc_m_s2", list, max_len=7000,
+            doc="the desired table acceleration itself [m/s^2], one value per loop period "
+                "(short scripted motions; the frame limit bounds the length)"),
+        Arg("name", str, max_len=64, doc="name of a desired_acc_m_s2 motion (recordings, status)"),
         Arg("scale", float, min=0.0, min_exclusive=True, max=10.0,
             doc="amplitude scale of the record [1]"),
         Arg("controller", str, max_len=32, doc="controller kind (tvc-paper, tvc-tuned, mrac, mrac+tvc)"),
@@ -202,7 +214,8 @@ COMMANDS: dict[str, Command] = {c.name: c for c in (
     Command("get_params", idempotent=True, doc="current controller and loop parameters"),
     Command("set_params", doc="change tunable parameters (refused while running)", args=(
         Arg("params", dict, required=True, max_len=256,
-            doc="map of parameter name -> new value; the core validates names and ranges"),
+            doc="map 'section.key' -> number (or section -> {key: number}); the core validates "
+                "names and ranges and refuses the whole change if one value is wrong"),
     )),
 )}
 
@@ -350,7 +363,7 @@ def encode_reply(reply: Mapping[str, Any]) -> bytes:
         frame = _pack(reply)
     except (TypeError, ValueError, OverflowError) as exc:
         return _pack(make_error(reply.get("id"), reply.get("state", "UNKNOWN"), reply.get("pub_seq", 0),
-                                ErrorCode.INTERNAL, f"reply could not be encoded: {exc}"))
+                                ErrorCode.INTERNAL_ERROR, f"reply could not be encoded: {exc}"))
     if len(frame) > MAX_FRAME_BYTES:
         return _pack(make_error(reply.get("id"), reply.get("state", "UNKNOWN"), reply.get("pub_seq", 0),
                                 ErrorCode.OVERSIZE, f"reply is {len(frame)} bytes > {MAX_FRAME_BYTES}"))
@@ -388,17 +401,38 @@ def decode_reply(frame: bytes) -> Reply:
 # Telemetry ``data`` fields the console knows how to show; the core may send more (shown as
 # they are) or fewer.  Units are in the names.
 TELEMETRY_FIELDS: dict[str, str] = {
-    "state": "lifecycle state name",
     "t_s": "time since the start of the run [s]",
+    "state": "lifecycle state name",
     "k": "sample index of the desired motion",
-    "acc_des_m_s2": "desired table acceleration [m/s^2]",
+    "n_samples": "length of the desired motion [samples]",
+    "acc_des_m_s2": "desired table acceleration (after ref_scale) [m/s^2]",
     "acc_meas_m_s2": "measured table acceleration [m/s^2]",
     "disp_m": "measured table displacement [m]",
-    "disp_ref_m": "displacement reference of the inner loop [m]",
+    "disp_ref_m": "displacement reference of the inner loop [m] (NaN when not defined)",
     "dp_pa": "actuator differential pressure [Pa]",
     "valve_cmd_v": "servo-valve command [V]",
-    "gains": "adaptive gains, name -> value (MRAC kp1, kp2, ku, ...)",
+    "velocity_m_s": "table velocity estimate of the supervisor [m/s]",
+    "ref_scale": "reference scale: 1 while playing, ramping to 0 in a program stop [1]",
+    "gains": "adaptive gains, name -> value (MRAC kp_disp_1_s2, kp_vel_1_s, ku)",
+    "signals": "every internal signal of the controller, name -> value",
+    "safety_flags": "names of the safety conditions that hold this cycle",
+    "safety_latched": "names of the causes tripped since the last reset",
+    "overruns": "missed loop deadlines so far",
+    "cycle": "loop cycle counter",
 }
+
+# Event ``data`` always has ``event`` (its name: state_changed, safety_trip, run_started,
+# run_ended, params_changed, ...); the topic is ``event.<name>`` so a tool may subscribe to
+# ``event.safety_trip`` alone, or to ``event`` for all of them.
+_EVENT_NAME_RE = re.compile(r"[a-z0-9_]{1,48}")
+
+
+def event_topic(data: Mapping[str, Any]) -> bytes:
+    """``event.<name>`` for an event map; plain ``event`` when its name is missing or odd."""
+    name = data.get("event")
+    if isinstance(name, str) and _EVENT_NAME_RE.fullmatch(name):
+        return TOPIC_EVENT + b"." + name.encode()
+    return TOPIC_EVENT
 
 
 @dataclasses.dataclass(frozen=True)
@@ -415,7 +449,7 @@ class PubMessage:
 def encode_pub(topic: bytes, seq: int, time_s: float, data: Mapping[str, Any]) -> list[bytes]:
     """The two frames of a published message: topic, payload.  Raises TypeError if ``data``
     holds something msgpack cannot carry even after :func:`to_wire` conversion."""
-    if topic not in TOPICS:
+    if not any(topic == t or topic.startswith(t + b".") for t in TOPICS):
         raise ValueError(f"unknown topic {topic!r}")
     return [topic, _pack({"v": PROTOCOL_VERSION, "seq": seq, "time_s": time_s, "data": dict(data)})]
 

@@ -429,6 +429,11 @@ class OperatorServer:
         except P.ProtocolError as exc:
             self._send(router, envelope, self._protocol_error(exc))
             return
+        # Any well-formed request is proof of a live console, a retry answered from the cache
+        # included (the core's operator heartbeat, when configured, counts it).
+        touch = getattr(self._core, "touch", None)
+        if callable(touch):
+            touch()
         client = (_user_id(frame), request.client_id)
         digest = ReplyCache.digest(payload)
         cached = self._cache.get(client, request.id)
@@ -456,7 +461,7 @@ class OperatorServer:
             if code is None:
                 self.stats.internal_errors += 1
                 log.exception("operator.command_failed", cmd=request.cmd, id=request.id)
-                code, message = P.ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"
+                code, message = P.ErrorCode.INTERNAL_ERROR, f"{type(exc).__name__}: {exc}"
             else:
                 self.stats.refused += 1
                 log.info("operator.command_refused", cmd=request.cmd, id=request.id, code=code,
@@ -502,9 +507,10 @@ class OperatorServer:
                     break
                 if topic is P.TOPIC_EVENT:
                     self._events_out += 1
+                    self._publish(xpub, P.event_topic(data) if isinstance(data, dict) else topic, data)
                 else:
                     self._telemetry_out += 1
-                self._publish(xpub, topic, data)
+                    self._publish(xpub, topic, data)
 
     def _heartbeat(self, xpub: zmq.Socket) -> None:
         self._publish(xpub, P.TOPIC_HEARTBEAT, {
