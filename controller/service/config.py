@@ -302,8 +302,9 @@ def _check_loopback(key: str, endpoint: str) -> None:
         raise ConfigError(key, f"must be tcp://127.0.0.1:PORT, ipc:// or inproc:// "
                                f"(loopback only), got {endpoint!r}")
     port = endpoint.rsplit(":", 1)[1]
-    if not (port.isdigit() and 0 < int(port) < 65536):
-        raise ConfigError(key, f"port must be 1..65535, got {port!r}")
+    # "*" asks ZeroMQ for any free port (tests, several services on one host).
+    if not (port == "*" or (port.isdigit() and 0 < int(port) < 65536)):
+        raise ConfigError(key, f"port must be 1..65535 or *, got {port!r}")
 
 
 def _build(cls: type, data: Any, prefix: str) -> Any:
@@ -348,7 +349,8 @@ def _cross_checks(cfg: ServiceConfig) -> None:
     if cfg.safety.stale_timeout_s < 2.0 * period_s:
         raise ConfigError("safety.stale_timeout_s",
                           f"must be >= 2 periods ({2e3 * period_s:g} ms at {lp.rate_hz} Hz)")
-    if cfg.operator.command_endpoint == cfg.operator.telemetry_endpoint:
+    op = cfg.operator
+    if op.command_endpoint == op.telemetry_endpoint and not op.command_endpoint.endswith(":*"):
         raise ConfigError("operator.telemetry_endpoint", "must differ from operator.command_endpoint")
 
 

@@ -666,6 +666,7 @@ class ControlLoop:
             self.driver.close()
             self.driver.open()
             self.supervisor.reset()
+            self.last_sample = None
         self.supervisor.begin_moving()
         self.driver.enable()
         self.run = run
@@ -780,6 +781,8 @@ class ControlLoop:
             self._shutdown = True
             if state in MOVING:
                 self._interlock(Cause.OPERATOR_ABORT, "service shutdown")
+            if self.run is not None:
+                self.run.end_reason = "service_shutdown"
             self._abandon_run("service_shutdown")
         else:
             raise Refused("unknown_command", f"unknown loop request {op!r}")

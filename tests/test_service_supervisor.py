@@ -1,0 +1,213 @@
+"""The safety supervisor as a pure object: synthetic sample streams in, actions out."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.service.config import parse_config
+from controller.service.supervisor import Cause, SafetyLimits, Supervisor, Tier
+from drivers.base import Sample, Valid
+from plant_sim.params import load_plant_params
+
+RATE_HZ = 1000
+DT = 1.0 / RATE_HZ
+PLANT = load_plant_params()
+
+
+def limits(**safety) -> SafetyLimits:
+    cfg = parse_config({"safety": safety})
+    return SafetyLimits.derive(cfg.safety, PLANT, 0.0, RATE_HZ)
+
+
+class Stream:
+    """Feeds a supervisor one sample per cycle with a fixed noise seed."""
+
+    def __init__(self, sup: Supervisor, seed: int = 1):
+        self.sup = sup
+        self.k = 0
+        self.rng = np.random.default_rng(seed)
+
+    def sample(self, d=0.0, a=0.0, p=0.0, valid=Valid.ALL, seq=None, t=None, noise=True):
+        if noise:
+            d += 1e-5 * self.rng.standard_normal()
+            a += 1e-2 * self.rng.standard_normal()
+            p += 1e4 * self.rng.standard_normal()
+        s = Sample(self.k * DT if t is None else t, d, a, p, valid, self.k if seq is None else seq)
+        return s
+
+    def step(self, s=None, u=0.0, a_ref=0.0, moving=True, **kw):
+        s = self.sample(**kw) if s is None else s
+        tier = self.sup.step(s, u, a_ref, moving)
+        self.k += 1
+        return tier
+
+
+def test_defaults_come_from_the_plant():
+    L = limits()
+    assert L.stroke_m == PLANT.table.stroke_m
+    assert L.stop_within_m == pytest.approx(PLANT.table.stroke_m - 0.02)
+    assert L.velocity_limit_m_s == PLANT.table.velocity_limit_m_s
+    assert L.force_limit_n == pytest.approx(0.9 * PLANT.hydraulics.supply_pressure_pa
+                                            * PLANT.hydraulics.piston_area_m2)
+    assert L.brake_decel_m_s2 == pytest.approx(0.5 * PLANT.table.force_limit_n / PLANT.table.mass_kg)
+    assert L.stale_cycles == 5  # 5 ms at 1 kHz
+
+
+def test_normal_operation_raises_nothing():
+    sup = Supervisor(limits())
+    st = Stream(sup)
+    for k in range(3000):
+        a = 3.0 * math.sin(2 * math.pi * 2 * k * DT)
+        d = -a / (2 * math.pi * 2) ** 2
+        assert st.step(d=d, a=a, p=2e6 * math.sin(k * DT), u=2.0, a_ref=a) is Tier.NONE
+    assert sup.flags == 0 and sup.latched == 0 and not sup.trips
+
+
+def test_nan_is_an_immediate_interlock_with_cause_and_values():
+    sup = Supervisor(limits())
+    st = Stream(sup)
+    for _ in range(10):
+        st.step()
+    assert st.step(a=math.nan) is Tier.INTERLOCK
+    trip = sup.trips[-1]
+    assert trip.cause == "sensor_nan" and trip.tier == "interlock"
+    assert trip.t_s == pytest.approx(10 * DT) and math.isnan(trip.values["acc_m_s2"])
+    # latched once: the next NaN does not raise again
+    assert st.step(a=math.nan) is Tier.NONE
+    assert sup.latched & Cause.SENSOR_NAN
+
+
+def test_invalid_flag_and_out_of_range_are_interlocks():
+    sup = Supervisor(limits())
+    st = Stream(sup)
+    st.step()
+    assert st.step(valid=Valid.DISP | Valid.DP) is Tier.INTERLOCK
+    assert sup.trips[-1].cause == "sensor_invalid"
+    sup2 = Supervisor(limits())
+    st2 = Stream(sup2)
+    st2.step()
+    assert st2.step(p=PLANT.sensors.dp_range_pa, noise=False) is Tier.INTERLOCK
+    assert "sensor_range" in [t.cause for t in sup2.trips]
+
+
+@pytest.mark.parametrize("how", ["same_seq", "same_time", "no_sample"])
+def test_stale_trips_exactly_at_the_timeout(how):
+    L = limits(stale_timeout_s=0.004)
+    assert L.stale_cycles == 4
+    sup = Supervisor(L)
+    st = Stream(sup)
+    for _ in range(20):
+        assert st.step() is Tier.NONE
+    last = st.sample()
+    sup.step(last, 0.0, 0.0, True)
+    tiers = []
+    for _ in range(L.stale_cycles):
+        if how == "no_sample":
+            tiers.append(sup.step(None, 0.0, 0.0, True))
+        elif how == "same_seq":
+            tiers.append(sup.step(Sample(last.t_s + 0.5, 0.0, 0.0, 0.0, Valid.ALL, last.seq), 0, 0, True))
+        else:
+            tiers.append(sup.step(Sample(last.t_s, 0.0, 0.0, 0.0, Valid.ALL, last.seq + 7), 0, 0, True))
+    assert tiers[:-1] == [Tier.NONE] * (L.stale_cycles - 1)
+    assert tiers[-1] is Tier.INTERLOCK and sup.trips[-1].cause == "stale"
+
+
+def test_stuck_channel_only_while_commanded():
+    L = limits(stuck_time_s=0.05)
+    sup = Supervisor(L)
+    st = Stream(sup)
+    # frozen readings with a small command: not stuck (the table may rest)
+    for _ in range(3 * L.stuck_cycles):
+        assert st.step(d=0.01, a=0.0, p=1e5, noise=False, u=0.1) is Tier.NONE
+    tiers = [st.step(d=0.01, a=0.0, p=1e5, noise=False, u=3.0) for _ in range(L.stuck_cycles)]
+    assert tiers[-1] is Tier.INTERLOCK and Tier.INTERLOCK not in tiers[:-1]
+    assert sup.trips[-1].cause == "stuck"
+
+
+def test_valve_saturation_too_long_is_a_program_stop():
+    L = limits(valve_saturation_s=0.1)
+    sup = Supervisor(L)
+    st = Stream(sup)
+    tiers = [st.step(u=10.0) for _ in range(L.valve_saturation_cycles)]
+    assert tiers[-1] is Tier.PROGRAM_STOP and set(tiers[:-1]) == {Tier.NONE}
+    assert sup.trips[-1].cause == "valve_saturation"
+
+
+def test_tracking_error_is_a_program_stop_and_off_when_zero():
+    sup = Supervisor(limits(tracking_error_m_s2=1.0, tracking_window_s=0.1))
+    st = Stream(sup)
+    tiers = [st.step(a=0.0, a_ref=3.0, u=1.0) for _ in range(300)]
+    assert Tier.PROGRAM_STOP in tiers and sup.trips[-1].cause == "tracking"
+    sup0 = Supervisor(limits(tracking_error_m_s2=0.0))
+    st0 = Stream(sup0)
+    assert {st0.step(a=0.0, a_ref=3.0, u=1.0) for _ in range(300)} == {Tier.NONE}
+
+
+def test_acceleration_and_force_limits_are_program_stops():
+    sup = Supervisor(limits(accel_limit_m_s2=10.0, force_limit_n=50e3))
+    st = Stream(sup)
+    st.step()
+    assert st.step(a=12.0) is Tier.PROGRAM_STOP
+    assert st.step(p=50e3 / PLANT.hydraulics.piston_area_m2 * 1.1) is Tier.PROGRAM_STOP
+    assert [t.cause for t in sup.trips] == ["acceleration", "force"]
+
+
+def ramp_to(sup: Supervisor, v_m_s: float, d_end_m: float) -> list[Tier]:
+    """Table moving at constant velocity until it reaches d_end."""
+    st = Stream(sup)
+    tiers = []
+    d = d_end_m - 0.2
+    while d < d_end_m:
+        tiers.append(st.step(d=d, u=0.3, noise=False))  # u below the stuck threshold
+        d += v_m_s * DT
+    return tiers
+
+
+def test_stroke_prediction_trips_early_in_proportion_to_speed():
+    L = limits()
+    fast = Supervisor(L)
+    tiers = ramp_to(fast, 1.2, 0.2)
+    k = tiers.index(Tier.INTERLOCK)
+    d_trip = fast.trips[0].values["disp_m"]
+    assert fast.trips[0].cause == "stroke"
+    v = 1.2
+    expected = L.stop_within_m - v * L.brake_latency_s - v * v / (2 * L.brake_decel_m_s2)
+    assert d_trip == pytest.approx(expected, abs=3 * v * DT)
+    assert d_trip < L.stop_within_m - 0.05
+    slow = Supervisor(L)
+    tiers = ramp_to(slow, 0.05, 0.24)
+    assert slow.trips[0].cause == "stroke"
+    assert slow.trips[0].values["disp_m"] > L.stop_within_m - 0.002
+    assert k > 0
+
+
+def test_velocity_limit_is_an_interlock():
+    sup = Supervisor(limits(stroke_m=10.0))
+    tiers = ramp_to(sup, 1.6, 0.1)
+    assert Tier.INTERLOCK in tiers and sup.trips[0].cause == "velocity"
+
+
+def test_reset_needs_the_condition_gone_but_not_the_event():
+    sup = Supervisor(limits())
+    st = Stream(sup)
+    st.step()
+    st.step(a=math.nan)
+    assert sup.blocking_causes() & Cause.SENSOR_NAN
+    st.step()
+    assert sup.blocking_causes() == 0
+    sup.external(Cause.OPERATOR_ABORT, 1.0, "abort")
+    assert sup.blocking_causes() == 0 and sup.latched & Cause.OPERATOR_ABORT
+    sup.acknowledge()
+    assert sup.latched == 0
+    assert st.step(a=math.nan) is Tier.INTERLOCK  # trips again after the reset
+
+
+def test_step_allocates_no_trip_in_normal_operation():
+    sup = Supervisor(limits())
+    st = Stream(sup)
+    for _ in range(500):
+        st.step(u=1.0, a_ref=0.0)
+    assert sup.trips == []
