@@ -30,6 +30,7 @@ Exception tree::
     OperatorError (RuntimeError)
      +-- OperatorSecurityError   refused to start: non-loopback bind without CURVE, bad key files
      +-- OperatorBindError       a socket could not bind (address in use, bad endpoint)
+    (both also config.ConfigError, so the CLI prints them as one line)
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ import structlog
 import zmq
 
 from controller.service import protocol as P
+from controller.service.config import ConfigError
 
 log = structlog.get_logger("controller.service.server")
 
@@ -56,12 +58,20 @@ class OperatorError(RuntimeError):
     """Base of the operator server's errors."""
 
 
-class OperatorSecurityError(OperatorError):
-    """The server refuses to start: its binding or its CURVE keys are not safe to use."""
+class OperatorSecurityError(OperatorError, ConfigError):
+    """The server refuses to start: its binding or its CURVE keys are not safe to use.
+    Also a ConfigError (key ``operator``), so ``shaketable serve`` reports it in one line."""
+
+    def __init__(self, message: str):
+        ConfigError.__init__(self, "operator", message)
 
 
-class OperatorBindError(OperatorError):
-    """A socket could not bind its endpoint."""
+class OperatorBindError(OperatorError, ConfigError):
+    """A socket could not bind its endpoint (in use, or not an address of this host).
+    Also a ConfigError naming the endpoint key, for the same one-line report."""
+
+    def __init__(self, key: str, message: str):
+        ConfigError.__init__(self, key, message)
 
 
 class Core(Protocol):
@@ -345,22 +355,24 @@ class OperatorServer:
     def _run(self) -> None:
         router = xpub = None
         try:
+            key, endpoint = "operator.command_endpoint", self._command_endpoint_cfg
             try:
                 router = self._context.socket(zmq.ROUTER)
                 self._secure(router)
                 router.maxmsgsize = P.MAX_TRANSPORT_BYTES
-                router.bind(self._command_endpoint_cfg)
+                router.bind(endpoint)
                 self.command_endpoint = router.last_endpoint.decode()
+                key, endpoint = "operator.telemetry_endpoint", self._telemetry_endpoint_cfg
                 xpub = self._context.socket(zmq.XPUB)
                 self._secure(xpub)
                 xpub.maxmsgsize = P.MAX_TRANSPORT_BYTES
                 # Verbose: every new subscriber's subscription reaches us, not only the first
                 # one per topic, so each late joiner gets an immediate heartbeat.
                 xpub.xpub_verbose = 1
-                xpub.bind(self._telemetry_endpoint_cfg)
+                xpub.bind(endpoint)
                 self.telemetry_endpoint = xpub.last_endpoint.decode()
             except zmq.ZMQError as exc:
-                self._start_error = OperatorBindError(f"operator socket cannot bind: {exc}")
+                self._start_error = OperatorBindError(key, f"cannot bind {endpoint}: {exc}")
                 return
             finally:
                 self._ready.set()
