@@ -13,14 +13,14 @@ Layout of a recording (every dataset has ``unit`` and ``description`` attributes
     /signals/<name>           the controller's internal signals (controller.SIGNALS: drive,
                               reference generator, adaptive gains, ...)
     /motion/desired_acc_m_s2  the whole prepared motion as loaded
-    /events                   JSON strings: state changes, trips, operator commands
+    /events                   JSON strings: state changes, trips, run start and end
 
 Crash safety: the file is opened with ``libver='latest'`` and switched to SWMR mode once
-its datasets exist, datasets are chunked and resizable, and the writer thread flushes at
-least every ``flush_interval_s / 2``.  The loop hands over its block at least that often, so
-``kill -9`` loses at most ``flush_interval_s`` of data and leaves a file that
-:func:`read_recording` opens (with ``swmr=True``).  A file without the ``complete``
-attribute did not end cleanly.
+its datasets exist, datasets are chunked and resizable, and the writer thread flushes within
+0.1 s (at most ``flush_interval_s / 4``) of receiving data.  The loop hands its block over at
+least every ``flush_interval_s / 2``, so ``kill -9`` loses less than ``flush_interval_s`` of
+data and leaves a file that :func:`read_recording` opens (with ``swmr=True``).  A file
+without the ``complete`` attribute did not end cleanly.
 
 Threading: :class:`Recording` is created off the real-time path (it creates the file);
 :meth:`Recording.take_block` / :meth:`Recording.submit` / :meth:`Recording.event` may run in
@@ -115,8 +115,8 @@ class Recording:
         attrs: root attributes (strings, numbers; dicts are stored as JSON).
         desired_acc_m_s2: the whole prepared motion, stored once.
         rate_hz: loop rate; with ``flush_interval_s`` it sets the block length.
-        flush_interval_s: the writer flushes at least every half of this; the loop should
-            submit its block at least as often (see :attr:`handover_s`).
+        flush_interval_s: bound on the data a crash may lose; the loop submits its block at
+            least every half of it (:attr:`handover_s`).
     """
 
     def __init__(self, path: str | Path, signal_names: tuple[str, ...], attrs: Mapping[str, Any],
@@ -161,7 +161,7 @@ class Recording:
             ds = f.create_dataset("events", (0,), maxshape=(None,), chunks=(64,),
                                   dtype=h5py.string_dtype())
             ds.attrs["unit"] = ""
-            ds.attrs["description"] = "JSON events: state changes, trips, operator commands"
+            ds.attrs["description"] = "JSON events: state changes, trips, run start and end"
             self._events = ds
             for k, v in attrs.items():
                 f.attrs[k] = json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else v
@@ -215,10 +215,13 @@ class Recording:
         f = self._f
         last_flush = time.monotonic()
         dirty = False
+        # Data reaches the file at most flush_gap_s after it reaches this thread, and the loop
+        # hands it over at least every handover_s: together well inside flush_interval_s.
+        flush_gap_s = min(0.1, self.handover_s / 2)
         try:
             while True:
                 try:
-                    kind, payload, n = self._q.get(timeout=self.handover_s / 2)
+                    kind, payload, n = self._q.get(timeout=flush_gap_s)
                 except queue.Empty:
                     kind = None
                 if kind == "rows":
@@ -234,7 +237,7 @@ class Recording:
                     self._final = dict(payload)
                     break
                 now = time.monotonic()
-                if dirty and now - last_flush >= self.handover_s:
+                if dirty and now - last_flush >= flush_gap_s:
                     f.flush()
                     last_flush = now
                     dirty = False
