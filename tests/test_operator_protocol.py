@@ -302,3 +302,18 @@ def test_keygen_writes_a_private_secret_and_refuses_to_overwrite(tmp_path):
         keys.load_keypair(public, need_secret=True)
     with pytest.raises(ValueError):
         keys.generate(tmp_path, "../escape")
+
+
+# -- the specification names everything the schema defines ------------------------------------
+def test_the_protocol_document_covers_the_schema():
+    from pathlib import Path
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "OPERATOR_PROTOCOL.md").read_text()
+    assert f"# Operator protocol, version {P.PROTOCOL_VERSION}" in doc
+    assert f"MAX_FRAME_BYTES = {P.MAX_FRAME_BYTES}" in doc
+    missing = [name for name in (
+        [f"`{c}`" for c in P.COMMANDS]
+        + [f"`{a.name}`" for c in P.COMMANDS.values() for a in c.args]
+        + [f"`{e.value}`" for e in P.ErrorCode]
+        + [f"`{t.decode()}`" for t in P.TOPICS]
+        + [f"`{f}`" for f in P.TELEMETRY_FIELDS]) if name not in doc]
+    assert not missing, f"docs/OPERATOR_PROTOCOL.md does not mention {missing}"
