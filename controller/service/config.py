@@ -411,6 +411,7 @@ def to_json(cfg: ServiceConfig) -> str:
 def configure_logging(cfg: LoggingConfig | None = None, *, fmt: str | None = None) -> None:
     """Configure structlog once: JSON lines for the service, a console renderer for the CLI."""
     import logging
+    import sys
 
     import structlog
 
@@ -418,7 +419,9 @@ def configure_logging(cfg: LoggingConfig | None = None, *, fmt: str | None = Non
     fmt = fmt or cfg.format
     renderer = (structlog.processors.JSONRenderer(sort_keys=True) if fmt == "json"
                 else structlog.dev.ConsoleRenderer(colors=False))
+    # stderr: stdout stays free for a command's own output (ctl, bench, scripts).
     structlog.configure(
+        logger_factory=structlog.PrintLoggerFactory(sys.stderr),
         processors=[structlog.processors.add_log_level,
                     structlog.processors.TimeStamper(fmt="iso", utc=True),
                     structlog.processors.format_exc_info, renderer],

@@ -757,8 +757,8 @@ class ControlLoop:
             sup.external(Cause.OPERATOR_ABORT, sup.last_t_s, "operator abort",
                          posted_cycle=req.cycle_posted, applied_cycle=self.cycle)
             self._interlock(0, "")
-            return {"posted_cycle": req.cycle_posted, "applied_cycle": self.cycle,
-                    "valve_mode": self.driver.mode.value}
+            return {"state": self.lifecycle.state.value, "posted_cycle": req.cycle_posted,
+                    "applied_cycle": self.cycle, "valve_mode": self.driver.mode.value}
         elif op == "heartbeat_lost":
             if state is State.RUNNING:
                 sup = self.supervisor

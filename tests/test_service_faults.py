@@ -1,0 +1,291 @@
+"""Fault tests: each injects one fault into a lockstep run of the real controller and plant and
+checks the supervisor's action in the recording (and in the plant's true state)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+import structlog
+
+from controller.service.config import parse_config
+from controller.service.core import CommandError, ServiceCore
+from controller.service.lifecycle import State
+from controller.service.recorder import read_recording
+from drivers.base import Sample
+from drivers.sim import InProcessDriver
+from plant_sim.model import D_T
+
+RATE_HZ = 1000
+
+
+class FaultyDriver(InProcessDriver):
+    """The in-process plant with one injected sensor fault from sample ``from_seq`` on, and a
+    log of the truth: true table displacement and the spool command each period used."""
+
+    def __init__(self, *a, fault: str | None = None, from_seq: int = 0, **kw):
+        super().__init__(*a, **kw)
+        self.fault = fault
+        self.from_seq = from_seq
+        self.true_disp_m: list[float] = []
+        self.spool_v: list[float] = []
+        self._frozen: Sample | None = None
+
+    def _open(self):
+        # A lockstep start re-opens the plant: the truth log restarts with it, row for row
+        # with the recording.
+        super()._open()
+        self.true_disp_m.clear()
+        self.spool_v.clear()
+        self._frozen = None
+
+    def _read(self, timeout_s):
+        s = super()._read(timeout_s)
+        self.true_disp_m.append(float(self.plant.x[D_T]))
+        self.spool_v.append(self._active_v)
+        if self.fault is None or s.seq < self.from_seq:
+            return s
+        if self.fault == "nan_acc":
+            return Sample(s.t_s, s.disp_m, math.nan, s.dp_pa, s.valid, s.seq)
+        if self.fault == "stale":
+            # The node stops updating: the same sample, same seq and time stamp, again and again.
+            if self._frozen is None:
+                self._frozen = s
+            return self._frozen
+        raise AssertionError(self.fault)
+
+
+@pytest.fixture
+def logs():
+    with structlog.testing.capture_logs() as captured:
+        yield captured
+
+
+@pytest.fixture
+def rig(tmp_path, logs):
+    """make(fault=..., from_seq=..., **config sections) -> started core with a FaultyDriver."""
+    made = []
+
+    def make(fault=None, from_seq=0, **sections):
+        data = {"loop": {"clock": "lockstep"}, "recording": {"dir": str(tmp_path / "runs"),
+                                                           "post_trip_s": 0.5},
+                "driver": {"sim": {"seed": 5}}}
+        for k, v in sections.items():
+            data.setdefault(k, {}).update(v)
+        drivers = []
+
+        def factory(cfg, plant, mass_kg):
+            d = FaultyDriver(cfg.loop.rate_hz, mass_kg, seed=cfg.driver.sim.seed, params=plant,
+                             fault=fault, from_seq=from_seq)
+            drivers.append(d)
+            return d
+
+        core = ServiceCore(parse_config(data), driver_factory=factory)
+        core.drivers = drivers
+        made.append(core)
+        return core.start()
+
+    yield make
+    for c in made:
+        c.close()
+
+
+def burst(seconds: float, amp_m_s2: float = 2.0, f_hz: float = 1.5) -> np.ndarray:
+    t = np.arange(int(seconds * RATE_HZ)) / RATE_HZ
+    return amp_m_s2 * np.sin(2 * np.pi * f_hz * t) * np.sin(np.pi * t / seconds) ** 2
+
+
+def run(core: ServiceCore, desired: np.ndarray, **load) -> tuple[dict, dict]:
+    core.handle("load", {"desired_acc_m_s2": desired, **load})
+    core.handle("arm")
+    n0 = core.runs_completed
+    core.handle("start")
+    result = core.wait_run_finished(n0, timeout_s=60)
+    return result, read_recording(result["recording"])
+
+
+def first(mask: np.ndarray) -> int:
+    idx = np.flatnonzero(mask)
+    assert idx.size, "never happened"
+    return int(idx[0])
+
+
+def test_stale_sensor_trips_within_the_configured_time(rig):
+    core = rig(fault="stale", from_seq=1500, safety={"stale_timeout_s": 0.01})
+    result, rec = run(core, burst(4.0))
+    assert result["end_reason"] == "interlock:stale"
+    codes = rec["attrs"]["state_codes"]
+    k_fault = first(rec["state"] == codes["FAULT"])
+    # the last fresh sample is seq 1500; the trip comes within 10 ms = 10 cycles of it
+    last_fresh = first(rec["seq"] == 1500)
+    assert 1 <= k_fault - last_fresh <= 10
+    assert np.all(rec["seq"][last_fresh:k_fault + 1] == 1500)
+    trip = result["trips"][0]
+    assert trip["cause"] == "stale" and trip["tier"] == "interlock"
+    assert rec["valve_mode"][k_fault] == rec["attrs"]["valve_mode_codes"]["hold"]
+    assert rec["hydraulics_off"][k_fault] == 1
+    assert core.state is State.FAULT and core.driver.mode.value == "hold"
+
+
+def test_nan_measurement_interlocks_in_the_same_cycle(rig):
+    core = rig(fault="nan_acc", from_seq=2000)
+    result, rec = run(core, burst(4.0))
+    assert result["end_reason"] == "interlock:sensor_nan"
+    k_nan = first(np.isnan(rec["acc_m_s2"]))
+    codes = rec["attrs"]["state_codes"]
+    assert rec["seq"][k_nan] == 2000
+    assert rec["state"][k_nan - 1] == codes["RUNNING"]
+    assert rec["state"][k_nan] == codes["FAULT"]
+    assert rec["valve_mode"][k_nan] == rec["attrs"]["valve_mode_codes"]["hold"]
+    trip = result["trips"][0]
+    assert trip["cause"] == "sensor_nan" and math.isnan(trip["values"]["acc_m_s2"])
+    # From the next SYNC on the spool is commanded to the hold set-point, whatever the controller said.
+    drv = core.drivers[-1]
+    assert all(v == 0.0 for v in drv.spool_v[k_nan + 1:])
+    # The cause is still there after a reset attempt?  The lockstep plant restarts, the fault
+    # (from seq 2000) is gone, so the reset succeeds; a new run can start.
+    core.handle("reset")
+    assert core.state is State.IDLE and not core.status()["safety"]["hydraulics_off"]
+
+
+def test_reset_is_refused_while_the_cause_is_present(rig):
+    core = rig(fault="nan_acc", from_seq=0)
+    core.handle("load", {"desired_acc_m_s2": burst(1.0)})
+    core.handle("arm")
+    core.handle("start")
+    core.wait_for_state(State.FAULT)
+    time.sleep(0.05)
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            core.handle("reset")
+        except CommandError as exc:
+            if exc.code == "refused_while_running":  # post-trip recording still closing
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
+                continue
+            assert exc.code == "cause_present" and "sensor_nan" in exc.message
+            break
+        raise AssertionError("reset accepted with the NaN still present")
+    assert core.state is State.FAULT
+    core.drivers[-1].fault = None
+    core.handle("reset")
+    assert core.state is State.IDLE
+
+
+def push_to_the_end(core: ServiceCore, amp_m_s2: float) -> tuple[dict, dict]:
+    """A desired acceleration that keeps pushing one way: the table would leave its stroke."""
+    desired = np.full(6 * RATE_HZ, amp_m_s2)
+    desired[:200] *= np.linspace(0.0, 1.0, 200)
+    return run(core, desired, controller="mrac+tvc", mass_kg=0.0)
+
+
+@pytest.mark.parametrize("amp_m_s2", [2.0, 10.0])
+def test_stroke_approach_stops_without_exceeding_the_stroke(rig, amp_m_s2):
+    core = rig(recording={"post_trip_s": 1.0})
+    result, rec = push_to_the_end(core, amp_m_s2)
+    assert result["end_reason"] == "interlock:stroke"
+    truth = np.abs(core.drivers[-1].true_disp_m)
+    stroke = core.limits.stroke_m
+    assert truth.max() < stroke - 0.01, f"table reached {truth.max():.4f} m of {stroke} m"
+    assert np.max(np.abs(rec["disp_m"])) < stroke - 0.01
+    # ... and it came to rest: the last 0.2 s of the post-trip record hardly move
+    tail = rec["disp_m"][-200:]
+    assert np.ptp(tail) < 2e-3
+    trip = result["trips"][0]
+    assert trip["cause"] == "stroke" and trip["values"]["predicted_stop_m"] > core.limits.stop_within_m
+
+
+def test_without_the_velocity_prediction_the_same_push_overruns_the_stroke(rig):
+    # The counter-example that shows the prediction is what keeps the table inside: a plain
+    # position limit (no braking distance, no latency) trips too late at 1.5 m/s.
+    core = rig(recording={"post_trip_s": 1.0},
+               safety={"brake_decel_m_s2": 1e9, "brake_latency_s": 0.0})
+    result, _rec = push_to_the_end(core, 10.0)
+    truth = np.abs(core.drivers[-1].true_disp_m)
+    assert truth.max() > core.limits.stop_within_m + 0.01
+
+
+def test_operator_abort_mid_run_holds_the_valve_within_one_period(rig):
+    core = rig()
+    core.handle("load", {"desired_acc_m_s2": burst(30.0)})
+    core.handle("arm")
+    n0 = core.runs_completed
+    core.handle("start")
+    while core.loop.run is None or core.loop.run.controller.k < 2000:
+        time.sleep(0.001)
+    reply = core.handle("abort")
+    assert reply["state"] == "FAULT" and reply["valve_mode"] == "hold"
+    # applied at the first cycle boundary after it was posted
+    assert reply["applied_cycle"] - reply["posted_cycle"] <= 1
+    result = core.wait_run_finished(n0)
+    assert result["end_reason"] == "interlock:operator_abort"
+    rec = read_recording(result["recording"])
+    codes = rec["attrs"]["state_codes"]
+    k = first(rec["state"] == codes["FAULT"])
+    hold = rec["attrs"]["valve_mode_codes"]["hold"]
+    assert rec["valve_mode"][k - 1] == rec["attrs"]["valve_mode_codes"]["active"]
+    assert np.all(rec["valve_mode"][k:] == hold)
+    # the plant's spool command is the hold set-point from the very next period on
+    drv = core.drivers[-1]
+    assert any(v != 0.0 for v in drv.spool_v[k - 50:k])
+    assert all(v == 0.0 for v in drv.spool_v[k + 1:])
+
+
+CHILD = textwrap.dedent("""
+    import json, sys, time
+    import numpy as np
+    from controller.service.config import configure_logging, parse_config
+    from controller.service.core import ServiceCore
+    configure_logging()
+    cfg = parse_config({"loop": {"clock": "timer", "rate_hz": 1000},
+                        "recording": {"dir": sys.argv[1], "flush_interval_s": 1.0},
+                        "logging": {"format": "json"}})
+    core = ServiceCore(cfg).start()
+    t = np.arange(60000) / 1000.0
+    core.handle("load", {"desired_acc_m_s2": 0.5 * np.sin(2 * np.pi * 1.0 * t) * np.minimum(t, 1.0)})
+    core.handle("arm")
+    print(json.dumps({"recording": core.handle("start")["recording"]}), flush=True)
+    while True:
+        time.sleep(0.05)
+        run = core.loop.run
+        print(json.dumps({"rows": run.rows if run else -1}), flush=True)
+""")
+
+
+def test_kill_9_mid_run_leaves_a_readable_recording_up_to_the_last_second(tmp_path):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True, env=env)
+    try:
+        path = json.loads(proc.stdout.readline())["recording"]
+        rows = -1
+        deadline = time.monotonic() + 60
+        while rows < 3000:
+            line = proc.stdout.readline()
+            assert line, "child died"
+            rows = json.loads(line)["rows"]
+            assert time.monotonic() < deadline
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    rec = read_recording(path)
+    n = rec["t_s"].size
+    # everything up to the last second (1000 cycles at 1 kHz) before the kill is in the file
+    assert n >= rows - 1000, (n, rows)
+    np.testing.assert_array_equal(rec["cycle"], np.arange(n))
+    assert np.all(np.diff(rec["t_s"]) > 0)
+    assert "complete" not in rec["attrs"]
+    assert rec["attrs"]["config"]["loop"]["clock"] == "timer"
+    assert rec["events"][0]["event"] in ("state_changed", "run_started")
