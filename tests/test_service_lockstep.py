@@ -1,0 +1,114 @@
+"""Lockstep reproduces the campaign: a run started (and stopped) over ZeroMQ against the
+in-process plant records the acceleration the offline campaign computes for the same
+record, mass, controller and seed."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import structlog
+
+from controller.campaign import Case, run_one
+from controller.service.client import OperatorClient
+from controller.service.config import parse_config
+from controller.service.core import ServiceCore
+from controller.service.recorder import read_recording
+from controller.service.server import OperatorServer
+
+ANY_PORT = "tcp://127.0.0.1:*"
+
+
+@pytest.fixture
+def service(tmp_path):
+    """make(seed) -> an OperatorClient talking to a lockstep ServiceCore behind the server."""
+    opened = []
+
+    def make(seed: int, **safety) -> OperatorClient:
+        cfg = parse_config({"loop": {"clock": "lockstep"}, "driver": {"sim": {"seed": seed}},
+                            "recording": {"dir": str(tmp_path / "runs")}, "safety": safety,
+                            "operator": {"command_endpoint": ANY_PORT,
+                                         "telemetry_endpoint": ANY_PORT}})
+        core = ServiceCore(cfg)
+        server = OperatorServer(core, cfg.operator)
+        core.on_event, core.on_telemetry = server.on_event, server.on_telemetry
+        core.start()
+        server.start()
+        client = OperatorClient(server.command_endpoint, timeout_s=10.0, retries=1)
+        opened.append((client, server, core))
+        return client
+
+    with structlog.testing.capture_logs():
+        yield make
+    for client, server, core in opened:
+        client.close()
+        server.stop()
+        core.close()
+
+
+def wait_run_end(client: OperatorClient, run_id: str, timeout_s: float = 60.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        st = client.check("status")
+        last = st.get("last_run") or {}
+        if last.get("run_id") == run_id:
+            return last
+        assert time.monotonic() < deadline, "run did not end"
+        time.sleep(0.05)
+
+
+def offline(record: str, mass_kg: float, kind: str) -> tuple[Case, dict]:
+    case = Case(record, mass_kg, kind, keep_traces=True)
+    return case, run_one(case)["traces"]
+
+
+@pytest.mark.parametrize("kind", ["tvc-paper", "tvc-tuned", "mrac", "mrac+tvc"])
+def test_a_lockstep_run_over_zeromq_equals_the_campaign(service, kind):
+    case, ref = offline("nacc1", 2500.0, kind)
+    client = service(case.seed)
+    client.check("load", record="nacc1", mass_kg=2500.0, controller=kind)
+    client.check("arm")
+    run_id = client.check("start")["run_id"]
+    last = wait_run_end(client, run_id)
+    assert last["end_reason"] == "completed" and last["trips"] == []
+    rec = read_recording(last["recording"])
+    n = ref["acc_m_s2"].size
+    assert rec["attrs"]["seed"] == case.seed
+    np.testing.assert_allclose(rec["acc_m_s2"][:n], ref["acc_m_s2"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rec["valve_cmd_v"][:n], ref["valve_cmd_v"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rec["disp_m"][:n], ref["disp_m"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rec["signals"]["ku"][:n], ref["ku"], rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(rec["desired_acc_m_s2"][:n], ref["desired_m_s2"])
+
+
+def test_a_run_stopped_over_zeromq_equals_the_campaign_up_to_the_stop(service):
+    case, ref = offline("nacc1", 600.0, "mrac+tvc")
+    client = service(case.seed)
+    client.check("load", record="nacc1", mass_kg=600.0, controller="mrac+tvc")
+    client.check("arm")
+    run_id = client.check("start")["run_id"]
+    while (client.check("status").get("run") or {}).get("k", 0) < 3000:
+        time.sleep(0.005)
+    client.check("stop")
+    last = wait_run_end(client, run_id)
+    assert last["end_reason"] == "stopped"
+    rec = read_recording(last["recording"])
+    m = int(np.count_nonzero(rec["ref_scale"] == 1.0))
+    assert 3000 <= m < ref["acc_m_s2"].size
+    np.testing.assert_allclose(rec["acc_m_s2"][:m], ref["acc_m_s2"][:m], rtol=0, atol=1e-9)
+    # after the stop the reference is ramped down, so the traces part
+    assert rec["ref_scale"][m] < 1.0
+
+
+@pytest.mark.shared
+def test_a_real_record_in_lockstep_equals_the_campaign(service, shared_dir):
+    case, ref = offline("elcentro", 7500.0, "mrac+tvc")
+    client = service(case.seed)
+    client.check("load", record="elcentro", mass_kg=7500.0, controller="mrac+tvc")
+    client.check("arm")
+    last = wait_run_end(client, client.check("start")["run_id"], timeout_s=120)
+    assert last["end_reason"] == "completed"
+    rec = read_recording(last["recording"])
+    n = ref["acc_m_s2"].size
+    np.testing.assert_allclose(rec["acc_m_s2"][:n], ref["acc_m_s2"], rtol=0, atol=1e-9)
