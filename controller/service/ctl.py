@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from typing import Any, TextIO
@@ -112,8 +113,16 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
         client.close()
     if not reply.ok:
         return fail(EXIT_REFUSED, f"refused: {reply.error_message} [{reply.error_code}; state {reply.state}]")
-    print(format_reply(cmd, reply, names=getattr(args, "names", None), full=getattr(args, "full", False),
-                       assigned=cmd_args.get("params") if cmd == "set_params" else None), file=out)
+    text = format_reply(cmd, reply, names=getattr(args, "names", None), full=getattr(args, "full", False),
+                        assigned=cmd_args.get("params") if cmd == "set_params" else None)
+    try:
+        print(text, file=out)
+        out.flush()
+    except BrokenPipeError:
+        # `ctl get-params | head`: the reader left early, which is not an error.  Point stdout
+        # at /dev/null so the interpreter's own flush at exit does not complain either.
+        if out is sys.stdout:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return EXIT_OK
 
 
