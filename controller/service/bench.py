@@ -1,0 +1,197 @@
+"""``shaketable bench loop``: timing of the timer clock policy beside Linux's cyclictest.
+
+For each rate (1 kHz and 2 kHz by default) the bench runs, one after the other in the same
+invocation and at the same period and priority:
+
+1. the service's loop (``clock = "timer"``, SCHED_FIFO at ``--priority`` where permitted)
+   driving the real ``mrac+tvc`` controller against the in-process plant for ``--seconds``;
+   the wake latency, period and compute time of every RUNNING cycle go into its ring buffers;
+2. ``cyclictest -m -p PRIO -i PERIOD_US -l LOOPS -q -h 10000`` (Debian package rt-tests),
+   whose histogram gives its p50 / p99 / max wake latency.
+
+The JSON written to ``--out`` has ``rates -> {"1000": {...}, "2000": {...}}`` with
+``wake_p50_us``, ``wake_p99_us``, ``wake_max_us``, ``compute_p50_us``, ``compute_p99_us``,
+``compute_max_us``, ``period_p99_us``, ``overruns``, ``cycles``, ``cyclictest_p50_us``,
+``cyclictest_p99_us``, ``cyclictest_max_us`` and ``ratio_p99`` (ours / cyclictest's; the
+target is <= 1.5).  The host is a shared VM: figures are percentiles of one run, to be read
+as such, and nothing here asserts a speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TARGET_RATIO = 1.5
+HIST_BINS_US = 10000
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, metavar="FILE.json", help="where to write the results")
+    parser.add_argument("--seconds", type=float, default=10.0, help="measurement time per rate and tool [s]")
+    parser.add_argument("--rates", default="1000,2000", help="comma-separated loop rates [Hz]")
+    parser.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority (0: normal scheduler)")
+    parser.add_argument("--controller", default="mrac+tvc", help="controller kind to run")
+    parser.add_argument("--mass-kg", type=float, default=2500.0, help="specimen mass of the sim plant [kg]")
+    parser.add_argument("--cpu", type=int, default=None, help="pin the loop thread and cyclictest to this CPU")
+    parser.add_argument("--record", action="store_true", help="also write the HDF5 recording while measuring")
+
+
+def _percentiles_us(values_ns: np.ndarray) -> tuple[float, float, float]:
+    if values_ns.size == 0:
+        return (float("nan"),) * 3
+    p50, p99 = np.percentile(values_ns, [50.0, 99.0])
+    return float(p50) / 1e3, float(p99) / 1e3, float(values_ns.max()) / 1e3
+
+
+def measure_loop(rate_hz: int, seconds: float, priority: int, controller: str, mass_kg: float,
+                 cpu: int | None, record: bool, out_dir: Path) -> dict[str, Any]:
+    """Run the service loop (timer clock) with the real controller; its timing figures."""
+    import structlog
+
+    from controller.service.config import parse_config
+    from controller.service.core import ServiceCore
+
+    n = int(seconds * rate_hz)
+    cfg = parse_config({
+        "loop": {"rate_hz": rate_hz, "clock": "timer", "sched_fifo_priority": priority,
+                 "cpu_affinity": [cpu] if cpu is not None else [], "mlockall": True,
+                 "stats_window": max(64, n + rate_hz), "max_consecutive_overruns": 1000},
+        "driver": {"backend": "sim", "sim": {"specimen_mass_kg": mass_kg}},
+        "controller": {"kind": controller},
+        "recording": {"enabled": record, "dir": str(out_dir)},
+        "safety": {"stop_settle_s": 0.0},
+    })
+    t = np.arange(n + 2 * rate_hz) / rate_hz
+    desired = 0.5 * np.sin(2 * np.pi * 1.0 * t) * np.minimum(t, 1.0)
+    with structlog.testing.capture_logs():
+        core = ServiceCore(cfg).start()
+        try:
+            core.handle("load", {"desired_acc_m_s2": desired, "controller": controller})
+            core.handle("arm")
+            core.handle("start")
+            timing = core.loop.timing
+            timing.clear()  # only RUNNING cycles count
+            time.sleep(seconds)
+            lat = timing.wake_latency.values_ns()
+            cmp_ = timing.compute.values_ns()
+            per = timing.period.values_ns()
+            overruns, cycles = timing.overruns, timing.cycles
+            warnings = list(core.loop.rt_warnings)
+            state = core.state.value
+            core.handle("abort")
+        finally:
+            core.close()
+    w50, w99, wmax = _percentiles_us(lat)
+    c50, c99, cmax = _percentiles_us(cmp_)
+    _, p99, pmax = _percentiles_us(per)
+    return {"wake_p50_us": w50, "wake_p99_us": w99, "wake_max_us": wmax,
+            "compute_p50_us": c50, "compute_p99_us": c99, "compute_max_us": cmax,
+            "period_p99_us": p99, "period_max_us": pmax, "overruns": int(overruns),
+            "cycles": int(cycles), "expected_cycles": n, "state_during": state,
+            "rt_warnings": warnings, "sched_fifo": priority > 0 and not any(
+                "SCHED_FIFO" in w for w in warnings)}
+
+
+def parse_cyclictest_histogram(text: str) -> dict[str, float]:
+    """p50 / p99 / max [us] from ``cyclictest -h`` output (one thread)."""
+    counts: dict[int, int] = {}
+    overflows = 0
+    max_us = float("nan")
+    for line in text.splitlines():
+        m = re.match(r"^(\d+)\s+(\d+)", line)
+        if m and not line.startswith("#"):
+            counts[int(m.group(1))] = counts.get(int(m.group(1)), 0) + int(m.group(2))
+        elif line.startswith("# Max Latencies"):
+            max_us = float(line.split(":")[1].split()[0])
+        elif line.startswith("# Histogram Overflows"):
+            overflows = int(line.split(":")[1].split()[0])
+    total = sum(counts.values()) + overflows
+    if total == 0:
+        raise ValueError("cyclictest printed no histogram")
+    bins = np.array(sorted(counts))
+    cum = np.cumsum([counts[b] for b in bins])
+
+    def pct(q: float) -> float:
+        i = int(np.searchsorted(cum, q * total))
+        return float(bins[i]) if i < bins.size else float(HIST_BINS_US)
+
+    return {"p50_us": pct(0.50), "p99_us": pct(0.99), "max_us": max_us, "samples": int(total),
+            "overflows": overflows}
+
+
+def measure_cyclictest(rate_hz: int, seconds: float, priority: int, cpu: int | None) -> dict[str, Any]:
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        return {"error": "cyclictest not installed (Debian package rt-tests)"}
+    period_us = int(round(1e6 / rate_hz))
+    loops = int(seconds * rate_hz)
+    cmd = [exe, "-m", "-p", str(priority), "-i", str(period_us), "-l", str(loops), "-q",
+           "-h", str(HIST_BINS_US)]
+    if cpu is not None:
+        cmd += ["-a", str(cpu)]
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds * 3 + 30)
+    except subprocess.TimeoutExpired:
+        return {"error": "cyclictest timed out", "command": " ".join(cmd)}
+    if out.returncode != 0:
+        return {"error": f"cyclictest exit {out.returncode}: {out.stderr.strip()[:300]}",
+                "command": " ".join(cmd)}
+    try:
+        res = parse_cyclictest_histogram(out.stdout)
+    except ValueError as exc:
+        return {"error": str(exc), "command": " ".join(cmd)}
+    res["command"] = " ".join(cmd)
+    return res
+
+
+def run(args: argparse.Namespace) -> int:
+    rates = [int(r) for r in str(args.rates).split(",") if r.strip()]
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    results: dict[str, Any] = {
+        "tool": "shaketable bench loop", "seconds_per_measurement": args.seconds,
+        "priority": args.priority, "controller": args.controller, "specimen_mass_kg": args.mass_kg,
+        "cpu": args.cpu, "recording": bool(args.record), "target_ratio_p99": TARGET_RATIO,
+        "host": {"machine": platform.machine(), "kernel": platform.release(),
+                 "python": platform.python_version(), "cpus": os.cpu_count()},
+        "method": "service loop (timer clock, real controller vs in-process plant) then "
+                  "cyclictest, sequentially, at the same period and priority",
+        "rates": {},
+    }
+    for rate in rates:
+        print(f"bench loop: {rate} Hz, service loop for {args.seconds:g} s ...", file=sys.stderr)
+        ours = measure_loop(rate, args.seconds, args.priority, args.controller, args.mass_kg,
+                            args.cpu, args.record, out.parent / "bench-runs")
+        print(f"bench loop: {rate} Hz, cyclictest for {args.seconds:g} s ...", file=sys.stderr)
+        ct = measure_cyclictest(rate, args.seconds, args.priority, args.cpu)
+        row = dict(ours)
+        if "error" in ct:
+            row["cyclictest_error"] = ct["error"]
+            row["ratio_p99"] = None
+        else:
+            row.update(cyclictest_p50_us=ct["p50_us"], cyclictest_p99_us=ct["p99_us"],
+                       cyclictest_max_us=ct["max_us"], cyclictest_samples=ct["samples"],
+                       cyclictest_command=ct["command"])
+            row["ratio_p99"] = (ours["wake_p99_us"] / ct["p99_us"]) if ct["p99_us"] > 0 else None
+        row["meets_target"] = row["ratio_p99"] is not None and row["ratio_p99"] <= TARGET_RATIO
+        results["rates"][str(rate)] = row
+    out.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+    for rate, row in results["rates"].items():
+        print(f"{rate} Hz: wake p99 {row['wake_p99_us']:.1f} us (cyclictest "
+              f"{row.get('cyclictest_p99_us', float('nan')):.1f} us, ratio "
+              f"{row['ratio_p99'] if row['ratio_p99'] is not None else 'n/a'}), compute p99 "
+              f"{row['compute_p99_us']:.1f} us, overruns {row['overruns']}")
+    print(f"wrote {out}")
+    return 0

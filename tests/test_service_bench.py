@@ -1,0 +1,54 @@
+"""`shaketable bench loop`: the JSON it writes and its cyclictest parser (no speed asserted)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+
+import pytest
+
+from controller.service import bench
+
+CYCLICTEST_OUTPUT = """\
+# /dev/cpu_dma_latency set to 0us
+000000 000000
+000001 000010
+000002 000870
+000003 000100
+000004 000010
+000050 000009
+000400 000001
+# Total: 000001000
+# Min Latencies: 00001
+# Avg Latencies: 00003
+# Max Latencies: 00400
+# Histogram Overflows: 00000
+"""
+
+
+def test_cyclictest_histogram_percentiles():
+    r = bench.parse_cyclictest_histogram(CYCLICTEST_OUTPUT)
+    assert r["samples"] == 1000
+    assert r["p50_us"] == 2.0
+    assert r["p99_us"] == 50.0  # 10 + 870 + 100 + 10 = 990 samples at <= 4 us
+    assert r["max_us"] == 400.0
+    with pytest.raises(ValueError):
+        bench.parse_cyclictest_histogram("# nothing\n")
+
+
+def test_bench_writes_the_documented_keys(tmp_path):
+    out = tmp_path / "bench.json"
+    args = argparse.Namespace(out=str(out), seconds=0.5, rates="1000", priority=0,
+                              controller="mrac+tvc", mass_kg=0.0, cpu=None, record=False)
+    assert bench.run(args) == 0
+    data = json.loads(out.read_text())
+    row = data["rates"]["1000"]
+    for key in ("wake_p50_us", "wake_p99_us", "wake_max_us", "compute_p99_us", "overruns",
+                "cycles", "ratio_p99"):
+        assert key in row
+    assert row["cycles"] > 0 and row["state_during"] == "RUNNING"
+    if shutil.which("cyclictest"):
+        assert row["cyclictest_p99_us"] >= 0 and row["cyclictest_samples"] == 500
+    else:
+        assert "cyclictest_error" in row
