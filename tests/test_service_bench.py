@@ -31,8 +31,11 @@ def test_cyclictest_histogram_percentiles():
     r = bench.parse_cyclictest_histogram(CYCLICTEST_OUTPUT)
     assert r["samples"] == 1000
     assert r["p50_us"] == 2.0
-    assert r["p99_us"] == 50.0  # 10 + 870 + 100 + 10 = 990 samples at <= 4 us
+    assert r["p99_us"] == 4.0  # 10 + 870 + 100 + 10 = 990 of 1000 samples at <= 4 us
     assert r["max_us"] == 400.0
+    one_fewer = CYCLICTEST_OUTPUT.replace("000004 000010", "000004 000009").replace(
+        "000050 000009", "000050 000010")
+    assert bench.parse_cyclictest_histogram(one_fewer)["p99_us"] == 50.0
     with pytest.raises(ValueError):
         bench.parse_cyclictest_histogram("# nothing\n")
 
