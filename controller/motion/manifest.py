@@ -108,7 +108,7 @@ def read_entry(entry: ManifestEntry, directory: str | Path | None = None) -> Gro
     header's dt and units must agree with the entry, for files with a time column the column's
     dt: a mismatch means the file is not the one the manifest describes.
     """
-    path = Path(directory if directory is not None else records_dir()) / entry.file
+    path = records_dir(directory) / entry.file
     if entry.format == "at2":
         motion = read_at2(path, name=entry.name)
         if abs(motion.dt_s - entry.dt_s) > 1e-9 * entry.dt_s:

@@ -13,22 +13,26 @@ The pipeline of :func:`prepare`, in order, and why:
    which removes the offset and linear drift of the digitised trace; an offset of 1 gal turns
    into metres of displacement within a minute.
 3. :func:`cosine_taper` -- half-cosine ramps of 1 s at both ends, so the table starts from rest
-   without a step in acceleration (the Hachinohe record starts mid-motion at -30 gal), then
-   :func:`come_to_rest` (step 7) once already: tapering a record whose motion starts in its
-   first second (El Centro peaks at 2.1 s) leaves a net velocity of several cm/s, and a
-   high-pass filter cannot remove that within the record; it would turn into metres of drift.
+   without a step in acceleration (the Hachinohe record starts mid-motion at -30 gal).
 4. :func:`resample` -- to the control rate with ``scipy.signal.resample_poly``, exact for the
    rational ratios of practical rates (0.02 s -> 1 kHz is 20/1), with its anti-imaging filter.
-5. :func:`bandpass` -- zero-phase 4th-order Butterworth band-pass, 0.1-30 Hz.  Below 0.1 Hz a
+5. :func:`band_limit` -- zero-phase 4th-order Butterworth band-pass, 0.1-30 Hz.  Below 0.1 Hz a
    record holds mostly drift and displacement the +/-250 mm stroke cannot follow; above
    30 Hz the valve (100 Hz, 2 ms delay) and the 14-23 Hz oil column cannot follow either, and
    what is left there is noise that the accelerometer loop would only amplify.  Zero phase
    keeps the timing of the peaks; the record is zero-padded before filtering (Boore & Bommer
    2005, "Processing of strong-motion accelerograms") so the acausal filter has room to act.
-6. :func:`cosine_taper` again, because filtering leaves small non-zero ends.
-7. :func:`come_to_rest` -- a tiny smooth correction that makes the integrated velocity and
-   displacement exactly zero at the end, so the table stops where it started.
-8. scale, then zero padding (2 s at the end) so the loop holds the table at rest after the motion.
+   The filtered motion is brought to rest in the displacement domain (C2-smooth 1 s ramps of
+   the displacement), because cutting the pads off in the acceleration domain throws away the
+   velocity the filter moved into them and makes the table drift (see :func:`band_limit`).
+6. :func:`come_to_rest` -- a tiny smooth correction that makes the trapezoid-integrated velocity
+   and displacement exactly zero at the end, so the table stops where it started.
+7. scale, then zero padding (2 s at the end) so the loop holds the table at rest after the motion.
+
+Done at the control rate (after step 4), steps 5-6 hold for the samples the loop will use.
+On the paper's records this gives peak table displacements of 0.07-0.33 m (El Centro NS
+0.10 m, as PEER's own processing of it; Northridge Sylmar 0.33 m, beyond the stroke at full
+scale; see :mod:`controller.motion.feasibility`).
 
 Velocity and displacement of a :class:`PreparedMotion` are the trapezoid integrals of its
 acceleration from rest, the same integration :func:`come_to_rest` zeroes.
@@ -45,9 +49,7 @@ import numpy as np
 from scipy.integrate import cumulative_trapezoid
 from scipy.signal import butter, resample_poly, sosfiltfilt
 
-from controller.motion.records import GroundMotion, RecordError
-
-G_M_S2 = 9.80665
+from controller.motion.records import G_M_S2, GroundMotion, RecordError
 
 
 # -- the steps ---------------------------------------------------------------------------------
@@ -154,20 +156,6 @@ def _filter_padded(acc_m_s2: np.ndarray, dt_s: float, band_hz: tuple[float | Non
     return sosfiltfilt(sos, np.concatenate([pad, a, pad]), padtype=None), n_pad
 
 
-def bandpass(acc_m_s2: np.ndarray, dt_s: float, band_hz: tuple[float | None, float | None] = (0.1, 30.0),
-             order: int = 4) -> np.ndarray:
-    """Zero-phase Butterworth band-pass (``sosfiltfilt``), cut back to the record's length.
-
-    Either edge may be None (high-pass or low-pass only).  ``order`` is the order of one pass;
-    filtering forwards and backwards squares the magnitude response (-6 dB at the edges) and
-    cancels the phase, so peaks keep their timing.  The record is zero-padded before filtering
-    (see :func:`_filter_padded`).  What the filter spreads into the pads is dropped here; see
-    :func:`band_limit` for the version that keeps the motion's rest state.
-    """
-    out, n_pad = _filter_padded(acc_m_s2, dt_s, band_hz, order)
-    return out[n_pad:out.size - n_pad]
-
-
 def _smooth_ramp(n: int) -> np.ndarray:
     """0 -> 1 over n samples as 6x^5 - 15x^4 + 10x^3: value, slope and curvature 0 at the start."""
     x = np.arange(n) / n
@@ -178,9 +166,13 @@ def band_limit(acc_m_s2: np.ndarray, dt_s: float, band_hz: tuple[float | None, f
                order: int = 4, ramp_s: float = 1.0) -> np.ndarray:
     """Band-pass a record and return the acceleration of a table that starts and ends at rest.
 
+    The filter is a zero-phase Butterworth (``sosfiltfilt``) of ``order`` per pass; filtering
+    forwards and backwards squares the magnitude response (-6 dB at the edges) and cancels the
+    phase.  Either edge of ``band_hz`` may be None (high-pass or low-pass only).
+
     A high-pass filter moves part of every record into the zero pads: a long-period precursor
     and tail whose velocity and displacement are not zero where the record starts and ends.
-    Cutting the pads off (as :func:`bandpass` does) throws that state away, and integrating
+    Cutting the pads off in the acceleration domain throws that state away, and integrating
     from rest then drifts: on the classic El Centro NS record, 0.58 m of displacement instead of
     0.10 m.  So here the displacement of the whole padded, filtered record is formed, cut to the
     record's window, brought to zero over ``ramp_s`` at both ends with a C2-smooth ramp, and
@@ -203,13 +195,14 @@ def band_limit(acc_m_s2: np.ndarray, dt_s: float, band_hz: tuple[float | None, f
 def resample(acc_m_s2: np.ndarray, dt_s: float, rate_hz: float) -> np.ndarray:
     """Resample to ``rate_hz`` with ``resample_poly`` (polyphase FIR, Kaiser window).
 
-    The ratio rate_hz * dt_s must be rational with a small denominator (exact to 1e-9), as it is
+    The ratio rate_hz * dt_s must be a fraction p/q with p, q <= 1000 (exact to 1e-9), as it is
     for every practical pair (0.02 s -> 1000 Hz = 20/1, 0.005 s -> 1024 Hz = 128/25 ...).
     """
     a = np.asarray(acc_m_s2, dtype=float)
     ratio = rate_hz * dt_s
     frac = Fraction(ratio).limit_denominator(1000)
-    if abs(float(frac) - ratio) > 1e-9 * ratio:
+    # Beyond 1000 the polyphase filter grows to 10^5 taps and more: not a practical rate pair.
+    if abs(float(frac) - ratio) > 1e-9 * ratio or frac.numerator > 1000:
         raise ValueError(f"cannot resample exactly from dt = {dt_s:g} s to {rate_hz:g} Hz "
                          f"(ratio {ratio:.12g} is not a simple fraction)")
     if frac == 1:
@@ -232,6 +225,7 @@ def come_to_rest(acc_m_s2: np.ndarray, dt_s: float) -> np.ndarray:
     t = np.arange(n) * dt_s
     T = t[-1]
     w = np.sin(np.pi * t / T) ** 2
+    w[0] = w[-1] = 0.0  # exactly, so the ends stay what they were
     basis = (w, w * (t - 0.5 * T) / T)
 
     def end_state(x: np.ndarray) -> np.ndarray:
@@ -340,10 +334,6 @@ def prepare(motion: GroundMotion, rate_hz: float, scale: float = 1.0, *,
         if baseline_order is not None:
             a = baseline_correct(a, motion.dt_s, baseline_order)
         a = cosine_taper(a, motion.dt_s, taper_s)
-        if rest_correction:
-            # Before filtering too: a taper over a record that starts mid-motion leaves a net
-            # velocity, which the high-pass would otherwise smear into the discarded pads.
-            a = come_to_rest(a, motion.dt_s)
         a = resample(a, motion.dt_s, rate_hz)
         if band_hz is not None:
             a = band_limit(a, dt_out, band_hz, filter_order, taper_s)
