@@ -74,7 +74,7 @@ def rig(tmp_path, logs):
     """make(fault=..., from_seq=..., **config sections) -> started core with a FaultyDriver."""
     made = []
 
-    def make(fault=None, from_seq=0, **sections):
+    def make(fault=None, from_seq=0, controller_factory=None, **sections):
         data = {"loop": {"clock": "lockstep"}, "recording": {"dir": str(tmp_path / "runs"),
                                                            "post_trip_s": 0.5},
                 "driver": {"sim": {"seed": 5}}}
@@ -88,7 +88,8 @@ def rig(tmp_path, logs):
             drivers.append(d)
             return d
 
-        core = ServiceCore(parse_config(data), driver_factory=factory)
+        core = ServiceCore(parse_config(data), driver_factory=factory,
+                           controller_factory=controller_factory)
         core.drivers = drivers
         made.append(core)
         return core.start()
@@ -181,35 +182,63 @@ def test_reset_is_refused_while_the_cause_is_present(rig):
     assert core.state is State.IDLE
 
 
-def push_to_the_end(core: ServiceCore, amp_m_s2: float) -> tuple[dict, dict]:
-    """A desired acceleration that keeps pushing one way: the table would leave its stroke."""
-    desired = np.full(6 * RATE_HZ, amp_m_s2)
-    desired[:200] *= np.linspace(0.0, 1.0, 200)
-    return run(core, desired, controller="mrac+tvc", mass_kg=0.0)
+class RunawayController:
+    """A controller fault: the real controller object is stepped as usual, but the valve gets
+    a constant opening, so the table runs at a steady speed towards its end stop (a speed set
+    by the valve, not by any controller tuning)."""
+
+    def __init__(self, inner, valve_cmd_v: float):
+        self._inner, self.valve_cmd_v = inner, valve_cmd_v
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def step(self, d, a, p, ref_scale=1.0):
+        self._inner.step(d, a, p, ref_scale)
+        return self.valve_cmd_v
 
 
-@pytest.mark.parametrize("amp_m_s2", [2.0, 10.0])
-def test_stroke_approach_stops_without_exceeding_the_stroke(rig, amp_m_s2):
-    core = rig(recording={"post_trip_s": 1.0})
-    result, rec = push_to_the_end(core, amp_m_s2)
+def runaway(valve_cmd_v: float):
+    from controller.api import build_controller
+
+    return lambda kind, dt_s, **kw: RunawayController(build_controller(kind, dt_s, **kw),
+                                                      valve_cmd_v)
+
+
+def push_to_the_end(rig, valve_cmd_v: float, **safety) -> tuple[ServiceCore, dict, dict]:
+    core = rig(controller_factory=runaway(valve_cmd_v), recording={"post_trip_s": 1.0},
+               safety=safety)
+    result, rec = run(core, np.zeros(6 * RATE_HZ))
+    return core, result, rec
+
+
+@pytest.mark.parametrize("valve_cmd_v", [0.3, 3.2])  # about 0.14 and 1.4 m/s
+def test_stroke_approach_stops_without_exceeding_the_stroke(rig, valve_cmd_v):
+    core, result, rec = push_to_the_end(rig, valve_cmd_v)
     assert result["end_reason"] == "interlock:stroke"
     truth = np.abs(core.drivers[-1].true_disp_m)
     stroke = core.limits.stroke_m
     assert truth.max() < stroke - 0.01, f"table reached {truth.max():.4f} m of {stroke} m"
     assert np.max(np.abs(rec["disp_m"])) < stroke - 0.01
     # ... and it came to rest: the last 0.2 s of the post-trip record hardly move
-    tail = rec["disp_m"][-200:]
-    assert np.ptp(tail) < 2e-3
-    trip = result["trips"][0]
-    assert trip["cause"] == "stroke" and trip["values"]["predicted_stop_m"] > core.limits.stop_within_m
+    assert np.ptp(rec["disp_m"][-200:]) < 2e-3
+    # (a valve step to 3.2 V also trips the acceleration limit first: a program stop, which a
+    # runaway valve ignores; the stroke interlock is what stops it)
+    trip = next(t for t in result["trips"] if t["cause"] == "stroke")
+    assert trip["tier"] == "interlock"
+    assert trip["values"]["predicted_stop_m"] > core.limits.stop_within_m
+    # the stop begins a braking distance early: the faster, the earlier
+    L, v = core.limits, abs(trip["values"]["velocity_m_s"])
+    early_m = v * L.brake_latency_s + v * v / (2 * L.brake_decel_m_s2)
+    assert trip["values"]["disp_m"] == pytest.approx(L.stop_within_m - early_m, abs=3e-3)
 
 
 def test_without_the_velocity_prediction_the_same_push_overruns_the_stroke(rig):
     # The counter-example that shows the prediction is what keeps the table inside: a plain
-    # position limit (no braking distance, no latency) trips too late at 1.5 m/s.
-    core = rig(recording={"post_trip_s": 1.0},
-               safety={"brake_decel_m_s2": 1e9, "brake_latency_s": 0.0})
-    result, _rec = push_to_the_end(core, 10.0)
+    # position limit (no braking distance, no latency) trips too late at 1.4 m/s.
+    core, result, _rec = push_to_the_end(rig, 3.2, brake_decel_m_s2=1e9, brake_latency_s=0.0,
+                                         velocity_limit_m_s=5.0)
+    assert result["end_reason"] == "interlock:stroke"
     truth = np.abs(core.drivers[-1].true_disp_m)
     assert truth.max() > core.limits.stop_within_m + 0.01
 

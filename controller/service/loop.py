@@ -459,7 +459,7 @@ class ControlLoop:
                 if sup.external(Cause.DRIVER, sup.last_t_s, f"write failed: {exc}"):
                     self._interlock(0, "")
             if tier is Tier.PROGRAM_STOP:
-                self._program_stop("program_stop:" + ",".join(cause_names(sup.latched)))
+                self._program_stop(",".join(cause_names(sup.latched)))
         self.last_u = u
         self.last_a_ref = a_ref
         if run is not None:
@@ -626,31 +626,36 @@ class ControlLoop:
             except Exception as exc:
                 self._emit({"event": "hydraulics_off_failed", "message": str(exc)})
 
+    def _report_trips(self, tier: str) -> str:
+        """Emit the trips not yet reported; returns the causes of those of ``tier``, first
+        first (the reason a run ends with)."""
+        sup = self.supervisor
+        new = sup.trips[self._trips_reported:]
+        for trip in new:
+            self._emit({"event": "safety_trip", **trip.as_dict()})
+        self._trips_reported = len(sup.trips)
+        return ",".join(t.cause for t in new if t.tier == tier)
+
     def _interlock(self, cause: int, message: str) -> None:
         """Valve safe within this period, then FAULT.  ``cause`` nonzero: an external trip."""
         sup = self.supervisor
         if cause:
             sup.external(Cause(cause), sup.last_t_s, message)
         self._safe_valve()
-        for trip in sup.trips[self._trips_reported:]:
-            self._emit({"event": "safety_trip", **trip.as_dict()})
-        self._trips_reported = len(sup.trips)
+        causes = self._report_trips("interlock") or ",".join(cause_names(sup.latched))
         if self.lifecycle.state is not State.FAULT:
-            self._transition(State.FAULT, "interlock: " + ",".join(cause_names(sup.latched)),
-                             causes=cause_names(sup.latched))
+            self._transition(State.FAULT, "interlock: " + causes, causes=causes.split(","))
             run = self.run
             if run is not None and self._post_trip_left < 0:
-                run.end_reason = "interlock:" + ",".join(cause_names(sup.latched))
+                run.end_reason = "interlock:" + causes
                 self._post_trip_left = self.post_trip_cycles
 
     _trips_reported = 0
 
-    def _program_stop(self, reason: str) -> None:
-        sup = self.supervisor
-        for trip in sup.trips[self._trips_reported:]:
-            self._emit({"event": "safety_trip", **trip.as_dict()})
-        self._trips_reported = len(sup.trips)
+    def _program_stop(self, fallback: str = "") -> None:
+        causes = self._report_trips("program_stop") or fallback
         if self.lifecycle.state is State.RUNNING:
+            reason = "program_stop:" + causes
             if self.run is not None:
                 self.run.end_reason = reason
             self._enter_stopping(self.ref_scale, reason)
@@ -763,7 +768,7 @@ class ControlLoop:
             if state is State.RUNNING:
                 sup = self.supervisor
                 sup.external(Cause.HEARTBEAT, sup.last_t_s, req.payload or "operator silent")
-                self._program_stop("program_stop:heartbeat")
+                self._program_stop("heartbeat")
         elif op == "reset":
             if self.run is not None:
                 raise Refused("refused_while_running", "the faulted run's recording is still "
