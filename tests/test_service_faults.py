@@ -1,15 +1,10 @@
 """Fault tests: each injects one fault into a lockstep run of the real controller and plant and
-checks the supervisor's action in the recording (and in the plant's true state)."""
+checks the supervisor's action in the recording (and in the plant's true state).  The kill -9
+test runs `shaketable serve` as a real subprocess: tests/test_service_main.py."""
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import signal
-import subprocess
-import sys
-import textwrap
 import time
 
 import numpy as np
@@ -267,54 +262,3 @@ def test_operator_abort_mid_run_holds_the_valve_within_one_period(rig):
     drv = core.drivers[-1]
     assert any(v != 0.0 for v in drv.spool_v[k - 50:k])
     assert all(v == 0.0 for v in drv.spool_v[k + 1:])
-
-
-CHILD = textwrap.dedent("""
-    import json, sys, time
-    import numpy as np
-    from controller.service.config import configure_logging, parse_config
-    from controller.service.core import ServiceCore
-    configure_logging()
-    cfg = parse_config({"loop": {"clock": "timer", "rate_hz": 1000},
-                        "recording": {"dir": sys.argv[1], "flush_interval_s": 1.0},
-                        "logging": {"format": "json"}})
-    core = ServiceCore(cfg).start()
-    t = np.arange(60000) / 1000.0
-    core.handle("load", {"desired_acc_m_s2": 0.5 * np.sin(2 * np.pi * 1.0 * t) * np.minimum(t, 1.0)})
-    core.handle("arm")
-    print(json.dumps({"recording": core.handle("start")["recording"]}), flush=True)
-    while True:
-        time.sleep(0.05)
-        run = core.loop.run
-        print(json.dumps({"rows": run.rows if run else -1}), flush=True)
-""")
-
-
-def test_kill_9_mid_run_leaves_a_readable_recording_up_to_the_last_second(tmp_path):
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path)], stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True, env=env)
-    try:
-        path = json.loads(proc.stdout.readline())["recording"]
-        rows = -1
-        deadline = time.monotonic() + 60
-        while rows < 3000:
-            line = proc.stdout.readline()
-            assert line, "child died"
-            rows = json.loads(line)["rows"]
-            assert time.monotonic() < deadline
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == -signal.SIGKILL
-    rec = read_recording(path)
-    n = rec["t_s"].size
-    # everything up to the last second (1000 cycles at 1 kHz) before the kill is in the file
-    assert n >= rows - 1000, (n, rows)
-    np.testing.assert_array_equal(rec["cycle"], np.arange(n))
-    assert np.all(np.diff(rec["t_s"]) > 0)
-    assert "complete" not in rec["attrs"]
-    assert rec["attrs"]["config"]["loop"]["clock"] == "timer"
-    assert rec["events"][0]["event"] in ("state_changed", "run_started")
