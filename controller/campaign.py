@@ -30,6 +30,8 @@ MASSES_KG = (0.0, 600.0, 2500.0, 7500.0, 10000.0)
 SCALE_MARGIN = 0.9
 #: Cases whose traces feed the figures in the manner of the paper's Figures 6-10.
 FIGURE_CASES = {("northridge", 7500.0), ("taft", 7500.0)}
+#: Figure 10 is also run from neutral initial gains (see Case.cold_start).
+COLD_START_CASE = ("northridge", 7500.0)
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,9 @@ class Case:
     records_dir: str | None = None
     keep_traces: bool = False
     noise_seed: int | None = None
+    #: Start the adaptive gains from neutral values (K_p = 0, K_u = 1) instead of the tuned
+    #: ones: the "inappropriate initial parameters" of the paper's Figure 10 discussion.
+    cold_start: bool = False
 
     @property
     def seed(self) -> int:
@@ -66,12 +71,19 @@ def run_one(case: Case) -> dict:
 
     t0 = time.perf_counter()
     motion = _prepared(case.record, case.scale, case.rate_hz, case.records_dir)
-    ctrl = build_controller(case.controller, 1.0 / case.rate_hz)
+    params = None
+    if case.cold_start:
+        import dataclasses
+        from controller.params import load_controller_params
+        base = load_controller_params()
+        params = dataclasses.replace(base, mrac_gains=dataclasses.replace(
+            base.mrac_gains, kp0_disp=0.0, kp0_vel=0.0, ku0=1.0))
+    ctrl = build_controller(case.controller, 1.0 / case.rate_hz, params=params)
     ctrl.load(motion.acc_m_s2)
     drv = InProcessDriver(case.rate_hz, case.mass_kg, seed=case.seed)
     res = run_case(ctrl, drv, record_signals=case.keep_traces)
     row = {"record": case.record, "mass_kg": case.mass_kg, "controller": case.controller,
-           "scale": case.scale, "seed": case.seed,
+           "scale": case.scale, "seed": case.seed, "cold_start": case.cold_start,
            **summarize(res.desired_m_s2, res.acc_m_s2, 1.0 / case.rate_hz),
            "peak_disp_m": float(np.max(np.abs(res.disp_m))),
            "peak_valve_cmd_v": float(np.max(np.abs(res.valve_cmd_v))),
@@ -106,13 +118,20 @@ def record_scales(records: Iterable[str], rate_hz: float, records_dir: str | Non
 
 def build_cases(records: Iterable[str], masses: Iterable[float], controllers: Iterable[str],
                 scales: dict[str, float], rate_hz: float, records_dir: str | None) -> list[Case]:
+    """Every (record, mass, controller) case, plus the cold-start pair of Figure 10."""
+    masses = tuple(float(m) for m in masses)
+    controllers = tuple(controllers)
     cases = []
     for rec in records:
         for m in masses:
             for kind in controllers:
                 keep = (rec, float(m)) in FIGURE_CASES
                 cases.append(Case(rec, float(m), kind, scales[rec], rate_hz, records_dir, keep))
-    # Longest records first keeps the pool busy to the end.
+    rec, m = COLD_START_CASE
+    if rec in scales and m in masses:
+        for kind in ("mrac", "mrac+tvc"):
+            if kind in controllers:
+                cases.append(Case(rec, m, kind, scales[rec], rate_hz, records_dir, True, cold_start=True))
     return cases
 
 

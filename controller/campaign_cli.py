@@ -138,8 +138,10 @@ def _campaign(args: argparse.Namespace) -> int:
     return 0
 
 
-def acceptance(rows: list[dict]) -> dict:
+def acceptance(all_rows: list[dict]) -> dict:
     """The issue's acceptance figures, computed from the runs."""
+    rows = [r for r in all_rows if not r.get("cold_start")]
+    cold = {r["controller"]: r for r in all_rows if r.get("cold_start")}
     masses = sorted({r["mass_kg"] for r in rows})
     records = sorted({r["record"] for r in rows})
     out: dict = {}
@@ -167,6 +169,12 @@ def acceptance(rows: list[dict]) -> dict:
     nr = by.get(("northridge", 7500.0, "mrac")), by.get(("northridge", 7500.0, "mrac+tvc"))
     if all(nr):
         out["northridge_7500_convergence_s"] = {"mrac": nr[0]["convergence_s"], "mrac+tvc": nr[1]["convergence_s"]}
+    if cold:
+        out["cold_start_northridge_7500"] = {k: {"convergence_s": v["convergence_s"],
+                                                 "nrms_time_pct": v["nrms_time_pct"]} for k, v in cold.items()}
+        cm, ct = cold.get("mrac"), cold.get("mrac+tvc")
+        if cm and ct and np.isfinite(cm["convergence_s"]) and cm["convergence_s"] > 0:
+            out["cold_start_convergence_ratio"] = ct["convergence_s"] / cm["convergence_s"]
     tt = out["median_nrms_pct"].get("tvc-tuned", {})
     if mt and tt:
         out["mrac_tvc_minus_tvc_tuned_median_pct"] = {m: mt[m] - tt[m] for m in mt if m in tt}
@@ -233,6 +241,13 @@ def _acceptance_md(acc: dict) -> str:
     if "northridge_7500_convergence_s" in acc:
         n = acc["northridge_7500_convergence_s"]
         lines.append(f"- Northridge, 7500 kg (Figure 10): mrac {n['mrac']:.2f} s, mrac+tvc {n['mrac+tvc']:.2f} s")
+    if "cold_start_northridge_7500" in acc:
+        c0 = acc["cold_start_northridge_7500"]
+        lines.append("- from neutral initial gains (K_p = 0, K_u = 1), Northridge, 7500 kg: "
+                     + ", ".join(f"{k} converges in {v['convergence_s']:.2f} s (NRMS {v['nrms_time_pct']:.2f} %)"
+                                 for k, v in c0.items())
+                     + (f"; ratio {acc['cold_start_convergence_ratio']:.2f} (paper about 0.5)"
+                        if "cold_start_convergence_ratio" in acc else ""))
     if "mrac_tvc_minus_tvc_tuned_median_pct" in acc:
         lines.append("- mrac+tvc minus tvc-tuned, median NRMS: "
                      + ", ".join(f"{m} kg {v:+.2f} %" for m, v in acc["mrac_tvc_minus_tvc_tuned_median_pct"].items()))
@@ -254,40 +269,50 @@ def _json_safe(obj):
 def write_outputs(rows: list[dict], scales: dict, out: Path, wall_s: float, figures: bool = True,
                   rate_hz: float = 1000.0) -> dict:
     out.mkdir(parents=True, exist_ok=True)
-    traces = {(r["record"], r["mass_kg"], r["controller"]): r.pop("traces") for r in rows if "traces" in r}
+    traces = {(r["record"], r["mass_kg"], r["controller"], r.get("cold_start", False)): r.pop("traces")
+              for r in rows if "traces" in r}
     acc = acceptance(rows)
-    summary = {"runs": rows, "scales": scales, "acceptance": acc, "campaign_wall_s": wall_s,
-               "rate_hz": rate_hz}
+    cold_rows = [r for r in rows if r.get("cold_start")]
+    rows = [r for r in rows if not r.get("cold_start")]
+    summary = {"runs": rows, "cold_start_runs": cold_rows, "scales": scales, "acceptance": acc,
+               "campaign_wall_s": wall_s, "rate_hz": rate_hz}
     (out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=1))
     md = ["# Campaign results", "", f"{len(rows)} runs in {wall_s:.1f} s.  Record scales: "
           + ", ".join(f"{k} {v:g}" for k, v in scales.items()), "", _acceptance_md(acc), "", _table2(rows), "",
           _table3(rows), ""]
     if figures:
-        md += ["### Figures", ""] + [f"![{p.stem}]({p.name})" for p in _figures(rows, traces, out, 1.0 / rate_hz)]
+        md += ["### Figures", ""] + [f"![{p.stem}]({p.name})"
+                                     for p in _figures(rows + cold_rows, traces, out, 1.0 / rate_hz)]
     (out / "tables.md").write_text("\n".join(md) + "\n")
     return summary
 
 
 def _figures(rows, traces, out: Path, dt_s: float) -> list[Path]:
     from controller import figures as F
-    made = [F.nrms_by_mass(rows, paper.TABLE3, out / "fig_table3_nrms_by_mass.png")]
-    for rec, n in (("northridge", 6), ("taft", 7)):
-        pair = {k: traces[(rec, 7500.0, k)] for k in ("tvc-paper", "mrac+tvc") if (rec, 7500.0, k) in traces}
+    made = [F.nrms_by_mass([r for r in rows if not r.get("cold_start")], paper.TABLE3,
+                           out / "fig_table3_nrms_by_mass.png")]
+    for rec in ("northridge", "taft"):
+        pair = {k: traces[(rec, 7500.0, k, False)] for k in ("tvc-paper", "mrac+tvc")
+                if (rec, 7500.0, k, False) in traces}
         if pair:
             made.append(F.time_history(pair, f"{rec}, 7500 kg specimen (Figure 6)",
                                        out / f"fig6_time_{rec}_7500.png"))
             made.append(F.spectra(pair, dt_s, f"{rec}, 7500 kg specimen (Figure 7)",
                                   out / f"fig7_psd_{rec}_7500.png"))
-        if (rec, 7500.0, "mrac+tvc") in traces:
-            made.append(F.adaptive_gains(traces[(rec, 7500.0, "mrac+tvc")],
+        if (rec, 7500.0, "mrac+tvc", False) in traces:
+            made.append(F.adaptive_gains(traces[(rec, 7500.0, "mrac+tvc", False)],
                                          f"adaptive gains, {rec}, 7500 kg (Figures 8-9)",
                                          out / f"fig8_gains_{rec}_7500.png"))
-    conv = {k: traces[("northridge", 7500.0, k)] for k in ("mrac", "mrac+tvc") if ("northridge", 7500.0, k) in traces}
-    if conv:
-        cs = {r["controller"]: r["convergence_s"] for r in rows
-              if r["record"] == "northridge" and r["mass_kg"] == 7500.0}
-        made.append(F.convergence(conv, dt_s, "tracking-error convergence, Northridge, 7500 kg (Figure 10)",
-                                  out / "fig10_convergence_northridge_7500.png", cs))
+    for cold, tag, what in ((False, "", "tuned initial gains"), (True, "_cold_start", "neutral initial gains")):
+        conv = {k: traces[("northridge", 7500.0, k, cold)] for k in ("mrac", "mrac+tvc")
+                if ("northridge", 7500.0, k, cold) in traces}
+        if conv:
+            cs = {r["controller"]: r["convergence_s"] for r in rows
+                  if r["record"] == "northridge" and r["mass_kg"] == 7500.0 and r.get("cold_start", False) == cold}
+            made.append(F.convergence(conv, dt_s, f"error convergence, Northridge, 7500 kg, {what} (Figure 10)",
+                                      out / f"fig10_convergence_northridge_7500{tag}.png", cs))
+            made.append(F.adaptive_gains_compare(conv, f"adaptive gains, Northridge, 7500 kg, {what}",
+                                                 out / f"fig10_gains_northridge_7500{tag}.png"))
     return made
 
 

@@ -92,6 +92,20 @@ def adaptive_gains(trace: Mapping[str, np.ndarray], title: str, path: Path) -> P
     return _save(fig, path)
 
 
+def adaptive_gains_compare(traces: Mapping[str, Mapping[str, np.ndarray]], title: str, path: Path) -> Path:
+    """Adaptive-gain histories of several controllers on one set of axes per gain."""
+    fig, axes = plt.subplots(3, 1, figsize=(9, 6.5), sharex=True)
+    for k, tr in traces.items():
+        for ax, key in zip(axes, ("kp_disp_1_s2", "kp_vel_1_s", "ku")):
+            ax.plot(tr["t_s"], tr[key], lw=0.9, color=COLORS.get(k), label=k)
+    for ax, label in zip(axes, ("$K_p$[0] [1/s$^2$]", "$K_p$[1] [1/s]", "$K_u$")):
+        ax.set_ylabel(label)
+    axes[0].legend(fontsize=8)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("time [s]")
+    return _save(fig, path)
+
+
 def convergence(traces: Mapping[str, Mapping[str, np.ndarray]], dt_s: float, title: str, path: Path,
                 convergence_s: Mapping[str, float] | None = None) -> Path:
     """Figure 10 style: the windowed tracking-error ratio of controllers over time."""

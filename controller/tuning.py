@@ -32,18 +32,18 @@ MRAC_SPACE = (
     ("sigma", -3.0, 0.0, True),
     ("kp0_disp", -15.0, 5.0, False),
     ("kp0_vel", -6.0, 3.0, False),
-    ("ku0", 0.8, 1.25, False),
-    ("preview_s", 0.0, 0.010, False),
+    ("ku0", 0.5, 1.5, False),
+    ("preview_s", 0.0, 0.020, False),
 )
 TVC_SPACE = (
-    ("k_df", 5.0, 150.0, False),
-    ("k_dr", 5.0, 150.0, False),
+    ("k_df", 1.0, 150.0, False),
+    ("k_dr", 1.0, 150.0, False),
     ("k_vr", 0.0, 6.0, False),
     ("k_vf", 0.0, 6.0, False),
     ("k_ar", 0.0, 0.03, False),
     ("k_af", 0.0, 0.03, False),
     ("k_pf_v_mpa", 0.0, 0.5, False),
-    ("preview_s", 0.0, 0.010, False),
+    ("preview_s", 0.0, 0.020, False),
 )
 TUNE_CASE = {"record": "nacc1", "mass_kg": 0.0}
 #: An evaluation that goes unstable or leaves the stroke scores this (NRMS in %).

@@ -79,10 +79,10 @@ def _derivative(x, u, p, dx):
 def _advance(x, p, h, n_sub, u_cmd, delay_buf, head, scratch):
     """Advance ``n_sub`` RK4 substeps of size h with command u_cmd held; returns the new head.
 
-    ``delay_buf`` is a ring buffer of substep commands implementing the transport delay;
-    its length is the delay in substeps (a zero-length delay is a buffer of length 1 that
-    is read after it is written).  ``scratch`` is a (5, n) work array, so nothing is
-    allocated per call.
+    ``delay_buf`` is a ring buffer of D + 1 substep commands implementing a transport delay
+    of D substeps: each substep writes the command at ``head``, advances ``head`` and reads
+    the slot there, which was written D substeps earlier (D = 0 reads what it just wrote).
+    ``scratch`` is a (5, n) work array, so nothing is allocated per call.
     """
     n = x.shape[0]
     k1 = scratch[0]
@@ -93,12 +93,9 @@ def _advance(x, p, h, n_sub, u_cmd, delay_buf, head, scratch):
     nbuf = delay_buf.shape[0]
     xlim = p[_XLIM]
     for _ in range(n_sub):
-        if nbuf == 1:
-            u = u_cmd
-        else:
-            u = delay_buf[head]
-            delay_buf[head] = u_cmd
-            head = (head + 1) % nbuf
+        delay_buf[head] = u_cmd
+        head = (head + 1) % nbuf
+        u = delay_buf[head]
         _derivative(x, u, p, k1)
         for i in range(n):
             xt[i] = x[i] + 0.5 * h * k1[i]
@@ -249,8 +246,8 @@ class TablePlant:
         self.h_s = self.dt_s / self.substeps
         self._p = pack_params(params, specimen_mass_kg)
         delay_steps = int(round(params.valve.delay_s / self.h_s))
-        self._delay = np.zeros(max(delay_steps, 1))
-        self._delay_exact = delay_steps > 0
+        self.delay_substeps = delay_steps
+        self._delay = np.zeros(delay_steps + 1)
         sn = params.sensors
         self.lvdt = SensorChain(sn.lvdt_range_m, sn.full_scale_v, sn.adc_bits)
         self.accel = SensorChain(sn.accel_range_m_s2, sn.full_scale_v, sn.adc_bits)
