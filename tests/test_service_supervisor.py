@@ -52,7 +52,7 @@ def test_defaults_come_from_the_plant():
     assert L.velocity_limit_m_s == PLANT.table.velocity_limit_m_s
     assert L.force_limit_n == pytest.approx(0.9 * PLANT.hydraulics.supply_pressure_pa
                                             * PLANT.hydraulics.piston_area_m2)
-    assert L.brake_decel_m_s2 == pytest.approx(0.5 * PLANT.table.force_limit_n / PLANT.table.mass_kg)
+    assert L.brake_decel_m_s2 == pytest.approx(PLANT.table.force_limit_n / PLANT.table.mass_kg)
     assert L.stale_cycles == 5  # 5 ms at 1 kHz
 
 
@@ -176,7 +176,7 @@ def test_stroke_prediction_trips_early_in_proportion_to_speed():
     v = 1.2
     expected = L.stop_within_m - v * L.brake_latency_s - v * v / (2 * L.brake_decel_m_s2)
     assert d_trip == pytest.approx(expected, abs=3 * v * DT)
-    assert d_trip < L.stop_within_m - 0.05
+    assert d_trip < L.stop_within_m - 0.03
     slow = Supervisor(L)
     tiers = ramp_to(slow, 0.05, 0.24)
     assert slow.trips[0].cause == "stroke"

@@ -135,7 +135,7 @@ class SafetyConfig:
     stroke_margin_m: float = _key(0.02, "m", "the stop must end this far inside the stroke",
                                   ge=0.0)
     brake_decel_m_s2: float = _key(0.0, "m/s^2", "deceleration assumed for the stroke "
-                                   "prediction; 0 = half the rated force over the moving mass",
+                                   "prediction; 0 = the rated force over the table mass",
                                    ge=0.0)
     brake_latency_s: float = _key(0.01, "s", "time from trip to braking (valve delay, spool "
                                   "travel, one period), travelled at full speed", ge=0.0, le=1.0)

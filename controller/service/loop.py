@@ -301,6 +301,7 @@ class ControlLoop:
 
     # -- the thread -----------------------------------------------------------------------
     def _thread_main(self) -> None:
+        switch_interval_s = sys.getswitchinterval()
         if self.clock != "lockstep":
             self.rt_warnings = apply_realtime(*self.rt, period_s=self.period_ns / 1e9)
         for w in self.rt_warnings:
@@ -326,6 +327,7 @@ class ControlLoop:
             raise
         finally:
             self._close_driver()
+            sys.setswitchinterval(switch_interval_s)
 
     def _run_timer(self) -> None:
         period = self.period_ns

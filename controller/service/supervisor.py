@@ -126,10 +126,10 @@ class SafetyLimits:
                command_limit_v: float = 10.0) -> "SafetyLimits":
         """Limits from ``[safety]`` (a SafetyConfig) where set, else from the plant parameters.
 
-        Derived defaults: stroke = table.stroke_m; braking deceleration = half the rated
-        force over table + specimen mass (a closed valve brakes far harder, through the oil
-        column, but the prediction must hold with margin); velocity = the rated table
-        velocity; acceleration = 90 % of the accelerometer range; force = 90 % of p_s A_p.
+        Derived defaults: stroke = table.stroke_m; braking deceleration = the rated force
+        over the table mass (the simulated table, valve closed at 1.3 m/s, stops at about
+        twice that, through the oil column); velocity = the rated table velocity;
+        acceleration = 90 % of the accelerometer range; force = 90 % of p_s A_p.
         """
         dt = 1.0 / rate_hz
         t, h, sn = plant.table, plant.hydraulics, plant.sensors
@@ -137,7 +137,9 @@ class SafetyLimits:
         if safety.stroke_margin_m >= stroke:
             raise ValueError(f"safety.stroke_margin_m ({safety.stroke_margin_m} m) must be below "
                              f"the stroke ({stroke} m)")
-        brake = safety.brake_decel_m_s2 or 0.5 * t.force_limit_n / (t.mass_kg + specimen_mass_kg)
+        # A closed valve brakes the table through the oil column; the specimen rides on its
+        # spring, so over the ~10 ms of a stop only the table mass is braked directly.
+        brake = safety.brake_decel_m_s2 or t.force_limit_n / t.mass_kg
 
         def cycles(seconds: float) -> int:
             # "Within the configured time": the largest whole number of periods that fits.
