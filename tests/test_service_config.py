@@ -139,3 +139,18 @@ def test_example_configs_load(path):
 def test_a_sim_lockstep_example_exists():
     clocks = {C.load_config(p).loop.clock for p in (REPO / "deploy" / "config").glob("*.toml")}
     assert "lockstep" in clocks
+
+
+def test_backend_options_are_checked_against_the_driver_at_start():
+    from controller.service.core import build_driver
+    from plant_sim.params import load_plant_params
+
+    plant = load_plant_params()
+    cfg = C.parse_config({"driver": {"backend": "can", "can": {"channel": "vcan9", "bogus": 1}}})
+    with pytest.raises(C.ConfigError) as info:
+        build_driver(cfg, plant, 0.0)
+    assert info.value.key == "driver.can.bogus" and "accepted:" in str(info.value)
+    ok = C.parse_config({"driver": {"backend": "can", "can": {"channel": "vcan9"}},
+                         "loop": {"rate_hz": 2000}})
+    drv = build_driver(ok, plant, 0.0)
+    assert drv.rate_hz == 2000 and not drv.is_open
