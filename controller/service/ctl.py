@@ -22,6 +22,12 @@ from controller.service import protocol as P
 
 EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_ANSWER = 0, 1, 2, 3
 
+_TIMEOUT_S = 2.0
+# load and set_params build controllers (a first numba compile) and read and check records
+# before they answer; a short per-attempt timeout would give up on a command that succeeds.
+_SLOW_TIMEOUT_S = 30.0
+_SLOW_ACTIONS = ("load", "set-params")
+
 # ctl action -> wire command.  Actions are spelt with hyphens on the command line.
 _SIMPLE = {"arm": "arm", "disarm": "disarm", "start": "start", "stop": "stop",
            "abort": "abort", "reset": "reset", "ping": "ping"}
@@ -37,7 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--telemetry-endpoint", default=None,
                    help=f"telemetry endpoint for watch (default: from --config, else {P.DEFAULT_TELEMETRY_ENDPOINT})")
     g.add_argument("--config", default=None, help="service TOML: take the endpoints from its [operator]")
-    g.add_argument("--timeout", type=float, default=2.0, metavar="S", help="wait per attempt [s] (default 2)")
+    g.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help=f"wait per attempt [s] (default {_TIMEOUT_S:g}; {_SLOW_TIMEOUT_S:g} for load and "
+                        f"set-params, which prepare controllers and records before answering)")
     g.add_argument("--retries", type=int, default=2, metavar="N",
                    help="resends after the first attempt (default 2); retries are safe, the "
                         "service executes a request once")
@@ -93,6 +101,8 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
         return _keygen(args, out, fail)
     try:
         endpoint, telemetry_endpoint = _endpoints(args)
+        if args.timeout is None:
+            args.timeout = _SLOW_TIMEOUT_S if args.action in _SLOW_ACTIONS else _TIMEOUT_S
         client = C.OperatorClient(endpoint, timeout_s=args.timeout, retries=args.retries,
                                   curve_secret_key_path=args.curve_secret_key,
                                   curve_server_key=args.curve_server_key)

@@ -7,8 +7,9 @@ Threads and sockets::
                                        touches either socket
     ZAP thread (zmq.auth)              checks CURVE client keys against the allow-list, only
                                        when CURVE is enabled
-    any core thread (loop, supervisor) calls on_event()/on_telemetry(): one deque append, no
-                                       socket, no lock, no blocking -- safe in the real-time path
+    any other thread                   calls on_event()/on_telemetry() (ServiceCore does so
+                                       from its dispatcher thread): one deque append, no socket,
+                                       no lock, no blocking -- safe even in a real-time path
 
 The operator thread polls both sockets with a short timeout (one telemetry period) and on every
 wake publishes what the callbacks queued, so published messages leave from the thread that owns
@@ -49,7 +50,7 @@ import structlog
 import zmq
 
 from controller.service import protocol as P
-from controller.service.config import ConfigError
+from controller.service.config import ConfigError, OperatorConfig
 
 log = structlog.get_logger("controller.service.server")
 
@@ -223,7 +224,6 @@ class OperatorServer:
                  event_queue_len: int = 4096, telemetry_queue_len: int = 1024):
         self._core = core
         if config is None:
-            from controller.service.config import OperatorConfig
             config = OperatorConfig()
         cfg = self._config = config
         self._command_endpoint_cfg = cfg.command_endpoint
