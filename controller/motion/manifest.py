@@ -62,6 +62,10 @@ def _entry(origin: str, name: str, table: dict) -> ManifestEntry:
     dt = table["dt_s"]
     if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (math.isfinite(dt) and dt > 0):
         raise RecordError(f"{where}: dt_s must be a number > 0, got {dt!r}")
+    for key in ("column", "time_column"):
+        v = table.get(key, 0)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise RecordError(f"{where}: {key} must be a column index >= 0, got {v!r}")
     try:
         unit_factor_m_s2(table["units"])
     except RecordError as exc:

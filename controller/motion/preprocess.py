@@ -250,7 +250,8 @@ class PreparedMotion:
         scale: the amplitude scale applied to the record.
         provenance: the source record's provenance plus ``preprocessing`` (the settings used
             and the trimmed window).
-        vel_m_s, disp_m: trapezoid integrals of acc_m_s2 from rest [m/s], [m].
+        vel_m_s, disp_m: trapezoid integrals of acc_m_s2 from rest [m/s], [m] (derived, not
+            constructor arguments).
     """
 
     name: str
@@ -258,8 +259,8 @@ class PreparedMotion:
     dt_s: float
     scale: float
     provenance: dict[str, Any] = field(default_factory=dict)
-    vel_m_s: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
-    disp_m: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
+    vel_m_s: np.ndarray = field(init=False, repr=False)
+    disp_m: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         a = np.array(self.acc_m_s2, dtype=float)
