@@ -172,3 +172,40 @@ def test_console_script_bad_input(processes, case):
     assert r.returncode == 2, (r.returncode, r.stderr)
     assert "Traceback" not in r.stdout
     _check_message(case, r.stderr)
+
+
+@pytest.mark.parametrize("where", ["inside a regular file", "an existing regular file"])
+def test_unusable_output_folder_is_one_line_exit_2(record_dir, tmp_path, capsys, where):
+    """--out that cannot be a folder is the user's to fix, like any other bad path."""
+    from controller.cli import main
+
+    blocker = tmp_path / "notafolder"
+    blocker.write_text("x")
+    out = blocker / "run" if where == "inside a regular file" else blocker
+    argv = ["simulate", "--record", str(record_dir / "good.csv"), "--controller", "tvc-paper", "--out", str(out)]
+    try:
+        rc = main(argv)
+    except Exception as exc:  # noqa: BLE001 - what a user would see as a traceback
+        pytest.fail(f"shaketable {' '.join(argv)} raised {type(exc).__name__}: {exc} (a traceback, exit 1)")
+    err = capsys.readouterr().err
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "notafolder" in lines[0], err
+
+
+def test_campaign_unusable_output_folder_is_one_line_exit_2(tmp_path, capsys):
+    """The same for `shaketable campaign --out` (where a late failure loses every run)."""
+    from controller.cli import main
+
+    blocker = tmp_path / "notafolder"
+    blocker.write_text("x")
+    argv = ["campaign", "--records", "nacc1", "--masses", "0", "--controllers", "tvc-paper", "--jobs", "1",
+            "--no-figures", "--out", str(blocker)]
+    try:
+        rc = main(argv)
+    except Exception as exc:  # noqa: BLE001
+        pytest.fail(f"shaketable {' '.join(argv)} raised {type(exc).__name__}: {exc} (a traceback, exit 1)")
+    err = capsys.readouterr().err
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "notafolder" in lines[0], err
