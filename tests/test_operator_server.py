@@ -8,6 +8,7 @@ and the server's stop() raises if one of its sockets is still open.
 from __future__ import annotations
 
 import collections
+import io
 import random
 import threading
 import time
@@ -18,6 +19,7 @@ import structlog
 import zmq
 
 from controller import cli
+from controller.service import ctl as ctl_module
 from controller.service import keys
 from controller.service import protocol as P
 from controller.service.client import (CommandRefused, OperatorAuthError, OperatorClient,
@@ -764,3 +766,29 @@ def test_ctl_watch_shows_live_values(server, core, capsys):
         assert text in last, (text, last)
     assert "\x1b[" not in out
     assert core.executed["ping"] >= 1     # the keepalive
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_watch_redraws_one_block_in_place_on_a_terminal():
+    out = _Terminal()
+    running = ctl_module.format_watch({"state": "RUNNING", "t_s": 1.0, "acc_des_m_s2": 0.5,
+                                       "acc_meas_m_s2": 0.25}, "RUNNING", 0.1)
+    idle = ctl_module.format_watch({}, "IDLE", None, note="no heartbeat for 5 s")
+    assert len(running) == len(idle)                  # a fixed block: no stale lines left behind
+    n = ctl_module._draw(out, True, 0, running)
+    n = ctl_module._print_above(out, True, n,
+                                ctl_module.format_event(P.PubMessage(b"event.safety_trip", 9, 0.0,
+                                                                     {"event": "safety_trip", "cause": "stroke"})))
+    assert n == 0                                     # the event scrolled; the block is redrawn below
+    n = ctl_module._draw(out, True, n, running)
+    n = ctl_module._draw(out, True, n, idle)
+    text = out.getvalue()
+    assert text.count(f"\x1b[{len(running)}F\x1b[J") == 2     # up over the block, clear, redraw
+    last = text.rsplit("\x1b[J", 1)[1]
+    assert last.count("\n") == len(idle)
+    assert "\x1b[2Kstate        IDLE\n" in last and "no heartbeat for 5 s" in last
+    assert "safety_trip: cause=stroke" in text
