@@ -143,7 +143,8 @@ def test_well_formed_record_runs(record_dir, capsys):
     assert Path(summary["record"]).name == "good.csv" and np.isfinite(summary["nrms_time_pct"])
 
 
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.shared) if c in NEEDS_SHARED else c
+                                  for c in CASES])
 def test_bad_input_is_one_line_exit_2(record_dir, capsys, case):
     from controller.cli import main
 
