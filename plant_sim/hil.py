@@ -355,6 +355,74 @@ class HilSimulator(Transmitter):
                 "valve_state": self.valve.state.name}
 
 
+class HilProcess:
+    """``python -m plant_sim.hil`` as a child process, returned once it printed ``ready``.
+
+    For tests, the bench and the demo.  ``args`` are extra command-line options.
+    """
+
+    def __init__(self, channel: str, interface: str = "remote", mode: str = "lockstep", seed: int = 0,
+                 config: str | Path | None = None, stats_out: str | Path | None = None,
+                 args: tuple = (), start_timeout_s: float = 60.0):
+        import subprocess
+        import tempfile
+
+        cmd = [sys.executable, "-m", "plant_sim.hil", "--interface", interface, "--channel", channel,
+               "--mode", mode, "--seed", str(seed), *map(str, args)]
+        if config:
+            cmd += ["--config", str(config)]
+        if stats_out:
+            cmd += ["--stats-out", str(stats_out)]
+        self.stats_out = stats_out
+        # stderr to a file: a pipe nobody drains could fill and stall the simulator mid-run.
+        self._stderr = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._stderr, text=True)
+        line = [""]
+        t = threading.Thread(target=lambda: line.__setitem__(0, self.proc.stdout.readline()), daemon=True)
+        t.start()
+        t.join(start_timeout_s)
+        if '"ready"' not in line[0]:
+            self.kill()
+            err = self.stderr_text()
+            raise DriverOpenError(f"plant-sim did not start: {line[0].strip() or 'no output'} {err[-800:]}")
+        self.ready = json.loads(line[0])
+
+    def terminate(self, timeout_s: float = 10.0) -> int:
+        """SIGTERM and wait (the simulator writes its stats on the way out)."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout_s)
+            except Exception:
+                self.proc.kill()
+                self.proc.wait(timeout_s)
+        return self.proc.returncode
+
+    def kill(self) -> None:
+        """SIGKILL: the simulator vanishes from the bus without a word."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10.0)
+
+    def stats(self) -> dict:
+        return json.loads(Path(self.stats_out).read_text()) if self.stats_out else {}
+
+    def stderr_text(self) -> str:
+        self._stderr.seek(0)
+        return self._stderr.read()
+
+    def close(self) -> None:
+        self.terminate()
+        self.proc.stdout.close()
+        self._stderr.close()
+
+    def __enter__(self) -> "HilProcess":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 # -- CLI ------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="plant-sim TOML file (see plant_sim.hil)")

@@ -528,14 +528,17 @@ class CanOpenDriver(Driver):
                     break
                 msg = self._recv(min(left, _HB_POLL_S))
                 if msg is None:
-                    silent = self._silent_nodes(_ALL_BITS & ~self._cycle_mask, time.monotonic())
-                    if silent:
-                        self._fault = silent
-                        raise DriverIOError(silent)
+                    # Waiting for a node whose heartbeat has stopped is waiting for nothing.
+                    if self._silent_nodes(_ALL_BITS & ~self._cycle_mask, time.monotonic()):
+                        break
                     continue
                 self._dispatch(msg)
+                if self._fault:
+                    break
             self._last_read_t = time.monotonic()
             mask = self._cycle_mask
+            if self._fault:  # the root cause (bus-off, EMCY, NMT) before its symptoms
+                raise DriverIOError(self._fault)
             if mask != _ALL_BITS:
                 for n in self.nodes:
                     if not mask & n.bit:
@@ -548,8 +551,6 @@ class CanOpenDriver(Driver):
                 if mask == 0:
                     self.counters["timeouts"] += 1
                     raise DriverTimeout(f"no TPDO within {timeout_s * 1e3:.1f} ms of SYNC {self._sync_counter}")
-            if self._fault:
-                raise DriverIOError(self._fault)
             self._check_valve_state()
         valid = (Valid.DISP if mask & _BIT_LVDT else 0) | (Valid.ACC if mask & _BIT_ACCEL else 0) | \
                 (Valid.DP if mask & _BIT_VALVE else 0)
@@ -582,6 +583,8 @@ class CanOpenDriver(Driver):
     def _set_mode(self, mode: ValveMode) -> None:
         target = _MODE_TO_STATE[mode]
         with self._rx_lock:
+            if self._fault and target is not P.ValveState.DISABLED:
+                raise DriverIOError(f"{self._fault}; close and reopen the driver")
             if self._valve_state is P.ValveState.FAULT:
                 if target is not P.ValveState.DISABLED:
                     raise DriverIOError(f"{self.valve.label()} is in FAULT; disable() resets it first")
