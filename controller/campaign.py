@@ -62,15 +62,20 @@ def _prepared(record: str, scale: float, rate_hz: float, records_dir: str | None
     return prepare(resolve(record, records_dir), rate_hz, scale=scale)
 
 
-def run_one(case: Case) -> dict:
-    """Run one case; returns its summary row (and traces when ``keep_traces``)."""
+def run_one(case: Case, motion=None) -> dict:
+    """Run one case; returns its summary row (and traces when ``keep_traces``).
+
+    ``motion`` (a PreparedMotion) overrides resolving ``case.record`` by name, for records
+    that need reader options (units, dt) the case does not carry.
+    """
     from controller.api import build_controller
     from controller.metrics import summarize
     from controller.runner import run_case
     from drivers.sim import InProcessDriver
 
     t0 = time.perf_counter()
-    motion = _prepared(case.record, case.scale, case.rate_hz, case.records_dir)
+    if motion is None:
+        motion = _prepared(case.record, case.scale, case.rate_hz, case.records_dir)
     params = None
     if case.cold_start:
         import dataclasses

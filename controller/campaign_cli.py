@@ -45,6 +45,12 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--records-dir", default=None, help="ground-motion folder (default ../shared/ground_motions)")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate [Hz] (default 1000)")
     p.add_argument("--seed", type=int, default=None, help="sensor-noise seed (default: the campaign's)")
+    p.add_argument("--units", default=None,
+                   help="units of a text record not in the manifest: g, m/s2 or gal (cm/s2)")
+    p.add_argument("--dt", type=float, default=None, dest="dt_s",
+                   help="sample interval [s] of a text record without a time column")
+    p.add_argument("--column", type=int, default=None, help="acceleration column of a multi-column text record (0-based)")
+    p.add_argument("--time-column", type=int, default=None, help="time column of a text record (0-based)")
     p.add_argument("--out", type=Path, default=None, help="write metrics JSON and PNG figures here")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
 
@@ -59,11 +65,19 @@ def _simulate(args: argparse.Namespace) -> int:
         raise ControllerError(f"unknown controller {args.controller!r}; choose one of {', '.join(CONTROLLER_KINDS)}")
     if not args.scale > 0:
         raise ValueError("--scale must be > 0")
-    motion = prepare(resolve(args.record, args.records_dir), args.rate_hz, scale=args.scale)
+    if args.mass < 0:
+        raise ValueError("--mass must be >= 0 kg")
+    if not args.record:
+        raise ValueError("--record is empty")
+    if args.out:
+        _ensure_out_dir(args.out)
+    motion = prepare(resolve(args.record, args.records_dir, dt_s=args.dt_s, units=args.units,
+                             column=args.column, time_column=args.time_column),
+                     args.rate_hz, scale=args.scale)
     check_feasibility(motion, load_plant_params(), args.mass)
     case = Case(args.record, args.mass, args.controller, args.scale, args.rate_hz, args.records_dir,
                 keep_traces=True, noise_seed=args.seed)
-    row = run_one(case)
+    row = run_one(case, motion)
     traces = row.pop("traces")
     summary = {k: v for k, v in row.items()}
     if args.json:
@@ -78,7 +92,6 @@ def _simulate(args: argparse.Namespace) -> int:
         print(f"  peak displacement  {1000 * row['peak_disp_m']:7.1f} mm")
     if args.out:
         from controller import figures
-        args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "metrics.json").write_text(json.dumps(summary, indent=2))
         title = f"{motion.name}, {args.mass:.0f} kg, {args.controller}"
         gains = ({k: traces[k] for k in ("kp_disp_1_s2", "kp_vel_1_s", "ku")}
@@ -103,10 +116,25 @@ def _add_campaign(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
+def _ensure_out_dir(out: Path) -> None:
+    """Create the output folder before any work, so an unusable one fails at once."""
+    from controller.cli import UserError
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise UserError(f"{out}: cannot use as output folder ({exc.strerror or exc})") from None
+
+
 def _parse_list(text: str | None, default, cast=str, allowed=None, what="value"):
     if text is None:
         return tuple(default)
-    items = tuple(cast(x.strip()) for x in text.split(",") if x.strip())
+    try:
+        items = tuple(cast(x.strip()) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ValueError(f"--{'masses' if what == 'mass' else what + 's'}: cannot read {text!r} as a comma-separated list") from None
     if allowed is not None:
         bad = [x for x in items if x not in allowed]
         if bad:
@@ -116,7 +144,10 @@ def _parse_list(text: str | None, default, cast=str, allowed=None, what="value")
 
 def _campaign(args: argparse.Namespace) -> int:
     records = _parse_list(args.records, _paper_motions(), allowed=_paper_motions(), what="record")
-    masses = _parse_list(args.masses, MASSES_KG, float)
+    masses = _parse_list(args.masses, MASSES_KG, float, what="mass")
+    if any(m < 0 for m in masses):
+        raise ValueError("--masses: a specimen mass must be >= 0 kg")
+    _ensure_out_dir(args.out)
     kinds = _parse_list(args.controllers, _controllers(), allowed=_controllers(), what="controller")
     t0 = time.perf_counter()
     print(f"campaign: {len(records)} motions x {len(masses)} masses x {len(kinds)} controllers "

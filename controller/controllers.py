@@ -23,6 +23,9 @@ from controller.params import ControllerParams, MRACGains, TVCGains
 from plant_sim.linear import specimen_stiffness_damping, table_state_space
 from plant_sim.params import PlantParams
 
+#: Smallest decay rate accepted for the reference model's slowest mode [rad/s].
+HURWITZ_MARGIN_RAD_S = 1e-3
+
 #: C of Eq. 12: the outputs are table displacement and velocity.
 C_OUT = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
 
@@ -73,8 +76,11 @@ def reference_model(plant: PlantParams, centring_hz: float, centring_damping: fl
 def lyapunov_weight(A_m: np.ndarray, B_m: np.ndarray, q_diag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """P of Eq. 20 (A_m^T P + P A_m = -Q) and the row B_m^T P C^T used by Eq. 23 (unit length)."""
     eig = np.linalg.eigvals(A_m)
-    if not np.all(eig.real < 0):
-        raise ControllerError(f"reference model is not Hurwitz (eigenvalues {eig})")
+    # A margin, not just < 0: an eigenvalue at -1e-8 rad/s passes "< 0" but leaves P so
+    # ill-conditioned that Eq. 23 adapts on rounding noise.
+    if not np.all(eig.real < -HURWITZ_MARGIN_RAD_S):
+        raise ControllerError(f"reference model is not Hurwitz with margin {HURWITZ_MARGIN_RAD_S} rad/s "
+                              f"(eigenvalues {eig})")
     Q = np.diag(q_diag)
     P = scipy.linalg.solve_continuous_lyapunov(A_m.T, -Q)
     b = B_m @ P @ C_OUT.T

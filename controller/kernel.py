@@ -40,7 +40,8 @@ S_VHAT, S_AHAT, S_XPREV, S_APREV = 6, 7, 8, 9
 S_KP1, S_KP2, S_KU = 10, 11, 12
 S_US, S_U, S_RDD, S_EPS, S_EY1, S_EY2, S_INIT = 13, 14, 15, 16, 17, 18, 19
 S_ADES = 20
-N_S = 21
+S_ROUT, S_RDOUT = 21, 22          # r_d, rdot_d the command of this sample used (pre-update)
+N_S = 23
 
 
 @numba.njit(cache=True)
@@ -121,6 +122,8 @@ def two_loop_step(s, c, a_des, x, a, dp):
     rd = s[S_RD]
     kgu = c[C_KG] * u_s
     rdd = kgu - c[C_2XW] * rd - c[C_W0SQ] * r
+    s[S_ROUT] = r
+    s[S_RDOUT] = rd
     s[S_R] = c[C_GA00] * r + c[C_GA01] * rd + c[C_GB0] * kgu
     s[S_RD] = c[C_GA10] * r + c[C_GA11] * rd + c[C_GB1] * kgu
     s[S_RDD] = rdd
@@ -138,7 +141,7 @@ def two_loop_step(s, c, a_des, x, a, dp):
 
 
 #: State indices behind TwoLoopController.SIGNALS, in order.
-SIGNAL_INDEX = (S_R, S_RD, S_RDD, S_US, S_U, S_VHAT, S_AHAT, S_KP1, S_KP2, S_KU, S_EY1, S_EY2,
+SIGNAL_INDEX = (S_ROUT, S_RDOUT, S_RDD, S_US, S_U, S_VHAT, S_AHAT, S_KP1, S_KP2, S_KU, S_EY1, S_EY2,
                 S_XM, S_XM + 1)
 
 

@@ -81,9 +81,10 @@ def test_generator_matches_lsim(dt):
     _, rd_ref, _ = signal.lsim((([g.gain, 0.0], den)), u1, t, interp=False)
     _, rdd_ref, _ = signal.lsim((([g.gain, 0.0, 0.0], den)), u1, t, interp=False)
     np.testing.assert_array_equal(got[:, 3], u)                      # TVC alone: drive = desired
-    # r_d and rdot_d read after step k are the state at t_{k+1}; rddot_d is the value at t_k.
-    np.testing.assert_allclose(got[:, 0], r_ref[1:], rtol=0, atol=1e-9 * np.abs(r_ref).max())
-    np.testing.assert_allclose(got[:, 1], rd_ref[1:], rtol=0, atol=1e-9 * np.abs(rd_ref).max())
+    # r_d, rdot_d and rddot_d read after step k are the values at t_k, the ones the command of
+    # step k used (the kernel records them before advancing the generator).
+    np.testing.assert_allclose(got[:, 0], r_ref[:-1], rtol=0, atol=1e-9 * np.abs(r_ref).max())
+    np.testing.assert_allclose(got[:, 1], rd_ref[:-1], rtol=0, atol=1e-9 * np.abs(rd_ref).max())
     np.testing.assert_allclose(got[:, 2], rdd_ref[:-1], rtol=0, atol=1e-9 * np.abs(rdd_ref).max())
 
 
@@ -111,17 +112,15 @@ def test_tvc_law_by_hand(gains):
     n = 400
     ctrl.load(rng.normal(0.0, 2.0, n))
     x, a, dp = rng.normal(0, 2e-3, n), rng.normal(0, 1.0, n), rng.normal(0, 1e6, n)
-    prev = _sig(ctrl)
     for k in range(n):
         u = ctrl.step(x[k], a[k], dp[k])
         now = _sig(ctrl)
-        expected = (tvc.k_dr * prev["r_d_m"] + tvc.k_vr * prev["rdot_d_m_s"] + tvc.k_ar * now["rddot_d_m_s2"]
+        expected = (tvc.k_dr * now["r_d_m"] + tvc.k_vr * now["rdot_d_m_s"] + tvc.k_ar * now["rddot_d_m_s2"]
                     - (tvc.k_df * x[k] + tvc.k_vf * now["v_hat_m_s"] + tvc.k_af * now["a_hat_m_s2"]
                        + tvc.k_pf_v_mpa * 1e-6 * dp[k]))
         assert abs(expected) < PARAMS.mrac.command_limit_v
         assert u == pytest.approx(expected, rel=1e-12, abs=1e-12)
         assert now["valve_cmd_v"] == u
-        prev = now
 
 
 def test_tvc_command_saturates():
@@ -423,12 +422,11 @@ def test_mrac_alone_has_displacement_feedback_only():
     rng = np.random.default_rng(9)
     n = 200
     ctrl.load(rng.normal(0, 1, n))
-    prev = _sig(ctrl)
     for _ in range(n):
         x, a = rng.normal(0, 1e-3), rng.normal(0, 1)
         u = ctrl.step(x, a, 1e6)
-        assert u == pytest.approx(k * (prev["r_d_m"] - x), rel=1e-12, abs=1e-15)
-        prev = _sig(ctrl)
+        now = _sig(ctrl)
+        assert u == pytest.approx(k * (now["r_d_m"] - x), rel=1e-12, abs=1e-15)
 
 
 def test_zoh_matrix_exponential():
