@@ -413,7 +413,10 @@ def write_motion_csv(gm: Any, folder: Path) -> Path:
 
 def _run_folder(out: Path | None) -> Path:
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # a file in the way, no permission: the user's to fix
+            raise ValueError(f"--out {out}: cannot create the run folder ({exc.strerror or exc})") from None
         return out
     base = Path("demo-out")
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -423,7 +426,12 @@ def _run_folder(out: Path | None) -> Path:
             d.mkdir(parents=True)  # exist_ok=False: two demos started in one second differ
             return d
         except FileExistsError:
-            continue
+            if d.is_dir():
+                continue
+            raise ValueError(f"{d}: cannot create the run folder (a file is in the way)") from None
+        except OSError as exc:
+            raise ValueError(f"{d}: cannot create the run folder ({exc.strerror or exc}); "
+                             "give --out DIR") from None
     raise DemoError(f"cannot create a run folder under {base}")
 
 
@@ -593,7 +601,7 @@ def run(args: argparse.Namespace) -> int:
         rc = _operate(args, console, run_dir, record_arg, dt_s, deadline, children, result)
     except (KeyboardInterrupt, _Interrupted) as exc:
         interrupted = True
-        console.line(f"  interrupted ({exc or 'Ctrl-C'}): stopping the run and the processes")
+        console.line(f"  interrupted ({str(exc) or 'Ctrl-C'}): stopping the run and the processes")
         _graceful_stop(result.get("operator"), console)
         rc = 130
     except TimeoutError as exc:
