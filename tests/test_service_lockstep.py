@@ -58,6 +58,20 @@ def wait_run_end(client: OperatorClient, run_id: str, timeout_s: float = 60.0) -
         time.sleep(0.05)
 
 
+def running_rows(rec: dict, ref: dict, last: dict) -> int:
+    """How many leading rows the campaign must match: all of them for a completed run; up to
+    the first safety trip otherwise (the campaign has no supervisor: a tuning that takes the
+    table within the stroke margin makes the service stop where the campaign goes on)."""
+    n = ref["acc_m_s2"].size
+    m = int(np.count_nonzero(rec["state"] == rec["attrs"]["state_codes"]["RUNNING"]))
+    if last["end_reason"] == "completed":
+        assert m == n and last["trips"] == []
+    else:
+        assert last["end_reason"].startswith(("interlock:", "program_stop:")), last["end_reason"]
+        assert m >= min(n, 2000), "tripped almost at once"
+    return min(m, n)
+
+
 def offline(record: str, mass_kg: float, kind: str) -> tuple[Case, dict]:
     case = Case(record, mass_kg, kind, keep_traces=True)
     return case, run_one(case)["traces"]
@@ -71,15 +85,14 @@ def test_a_lockstep_run_over_zeromq_equals_the_campaign(service, kind):
     client.check("arm")
     run_id = client.check("start")["run_id"]
     last = wait_run_end(client, run_id)
-    assert last["end_reason"] == "completed" and last["trips"] == []
     rec = read_recording(last["recording"])
-    n = ref["acc_m_s2"].size
+    n = running_rows(rec, ref, last)
     assert rec["attrs"]["seed"] == case.seed
-    np.testing.assert_allclose(rec["acc_m_s2"][:n], ref["acc_m_s2"], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(rec["valve_cmd_v"][:n], ref["valve_cmd_v"], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(rec["disp_m"][:n], ref["disp_m"], rtol=0, atol=1e-9)
-    np.testing.assert_allclose(rec["signals"]["ku"][:n], ref["ku"], rtol=0, atol=1e-9)
-    np.testing.assert_array_equal(rec["desired_acc_m_s2"][:n], ref["desired_m_s2"])
+    np.testing.assert_allclose(rec["acc_m_s2"][:n], ref["acc_m_s2"][:n], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rec["valve_cmd_v"][:n], ref["valve_cmd_v"][:n], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rec["disp_m"][:n], ref["disp_m"][:n], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rec["signals"]["ku"][:n], ref["ku"][:n], rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(rec["desired_acc_m_s2"][:n], ref["desired_m_s2"][:n])
 
 
 def test_a_run_stopped_over_zeromq_equals_the_campaign_up_to_the_stop(service):
@@ -108,7 +121,6 @@ def test_a_real_record_in_lockstep_equals_the_campaign(service, shared_dir):
     client.check("load", record="elcentro", mass_kg=7500.0, controller="mrac+tvc")
     client.check("arm")
     last = wait_run_end(client, client.check("start")["run_id"], timeout_s=120)
-    assert last["end_reason"] == "completed"
     rec = read_recording(last["recording"])
-    n = ref["acc_m_s2"].size
-    np.testing.assert_allclose(rec["acc_m_s2"][:n], ref["acc_m_s2"], rtol=0, atol=1e-9)
+    n = running_rows(rec, ref, last)
+    np.testing.assert_allclose(rec["acc_m_s2"][:n], ref["acc_m_s2"][:n], rtol=0, atol=1e-9)
