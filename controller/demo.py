@@ -797,7 +797,7 @@ def _report(result: dict, run_dir: Path, console: Console, t_start: float) -> in
                "figures": [str(out / p) for p in pngs], "run_ended": result.get("ended"),
                "final_state": result.get("final_state")}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
-    console.line(f"  report written ({time.monotonic() - t0:.1f} s)")
+    console.line(f"  metrics and figures written in {time.monotonic() - t0:.1f} s")
     console.line("results")
     console.line(f"  NRMS (time domain)    {m['nrms_time_pct']:.3f} %")
     console.line(f"  frequency error       {m['freq_error']:.4g} g^2/Hz")
