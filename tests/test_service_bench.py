@@ -42,7 +42,7 @@ def test_cyclictest_histogram_percentiles():
 
 def test_bench_writes_the_documented_keys(tmp_path):
     out = tmp_path / "bench.json"
-    args = argparse.Namespace(out=str(out), seconds=0.5, rates="1000", priority=0,
+    args = argparse.Namespace(out=str(out), seconds=1.0, rates="1000", priority=0, repeat=2,
                               controller="mrac+tvc", mass_kg=0.0, cpu=None, record=False)
     assert bench.run(args) == 0
     data = json.loads(out.read_text())
@@ -50,8 +50,8 @@ def test_bench_writes_the_documented_keys(tmp_path):
     for key in ("wake_p50_us", "wake_p99_us", "wake_max_us", "compute_p99_us", "overruns",
                 "cycles", "ratio_p99"):
         assert key in row
-    assert row["cycles"] > 0 and row["state_during"] == "RUNNING"
+    assert row["cycles"] > 0 and row["state_during"] == "RUNNING" and row["slices"] == 2
     if shutil.which("cyclictest"):
-        assert row["cyclictest_p99_us"] >= 0 and row["cyclictest_samples"] == 500
+        assert row["cyclictest_p99_us"] >= 0 and row["cyclictest_samples"] == 1000
     else:
         assert "cyclictest_error" in row

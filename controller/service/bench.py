@@ -1,7 +1,8 @@
 """``shaketable bench loop``: timing of the timer clock policy beside Linux's cyclictest.
 
-For each rate (1 kHz and 2 kHz by default) the bench runs, one after the other in the same
-invocation and at the same period and priority:
+For each rate (1 kHz and 2 kHz by default) the bench runs, in the same invocation and at the
+same period and priority, interleaved in ``--repeat`` slices (alternating which goes first, so
+both see the same noise of a shared host) whose samples are pooled:
 
 1. the service's loop (``clock = "timer"``, SCHED_FIFO at ``--priority`` where permitted)
    driving the real ``mrac+tvc`` controller against the in-process plant for ``--seconds``;
@@ -46,6 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mass-kg", type=float, default=2500.0, help="specimen mass of the sim plant [kg]")
     parser.add_argument("--cpu", type=int, default=None, help="pin the loop thread and cyclictest to this CPU")
     parser.add_argument("--record", action="store_true", help="also write the HDF5 recording while measuring")
+    parser.add_argument("--repeat", type=int, default=4,
+                        help="interleaved slices per rate (ours and cyclictest alternate)")
 
 
 def _percentiles_us(values_ns: np.ndarray) -> tuple[float, float, float]:
@@ -57,7 +60,8 @@ def _percentiles_us(values_ns: np.ndarray) -> tuple[float, float, float]:
 
 def measure_loop(rate_hz: int, seconds: float, priority: int, controller: str, mass_kg: float,
                  cpu: int | None, record: bool, out_dir: Path) -> dict[str, Any]:
-    """Run the service loop (timer clock) with the real controller; its timing figures."""
+    """Run the service loop (timer clock) with the real controller; the raw timing samples
+    [ns] of its RUNNING cycles and its counters."""
     import structlog
 
     from controller.service.config import parse_config
@@ -84,28 +88,19 @@ def measure_loop(rate_hz: int, seconds: float, priority: int, controller: str, m
             timing = core.loop.timing
             timing.clear()  # only RUNNING cycles count
             time.sleep(seconds)
-            lat = timing.wake_latency.values_ns()
-            cmp_ = timing.compute.values_ns()
-            per = timing.period.values_ns()
-            overruns, cycles = timing.overruns, timing.cycles
-            warnings = list(core.loop.rt_warnings)
-            state = core.state.value
+            out = {"wake_ns": timing.wake_latency.values_ns(), "compute_ns": timing.compute.values_ns(),
+                   "period_ns": timing.period.values_ns(), "overruns": timing.overruns,
+                   "cycles": timing.cycles, "expected_cycles": n,
+                   "rt_warnings": list(core.loop.rt_warnings), "state_during": core.state.value}
             core.handle("abort")
         finally:
             core.close()
-    w50, w99, wmax = _percentiles_us(lat)
-    c50, c99, cmax = _percentiles_us(cmp_)
-    _, p99, pmax = _percentiles_us(per)
-    return {"wake_p50_us": w50, "wake_p99_us": w99, "wake_max_us": wmax,
-            "compute_p50_us": c50, "compute_p99_us": c99, "compute_max_us": cmax,
-            "period_p99_us": p99, "period_max_us": pmax, "overruns": int(overruns),
-            "cycles": int(cycles), "expected_cycles": n, "state_during": state,
-            "rt_warnings": warnings, "sched_fifo": priority > 0 and not any(
-                "SCHED_FIFO" in w for w in warnings)}
+    return out
 
 
-def parse_cyclictest_histogram(text: str) -> dict[str, float]:
-    """p50 / p99 / max [us] from ``cyclictest -h`` output (one thread)."""
+def parse_cyclictest_histogram(text: str) -> dict[str, Any]:
+    """Histogram (us -> count), overflows and max [us] from ``cyclictest -h`` output (one
+    thread), with its p50 / p99."""
     counts: dict[int, int] = {}
     overflows = 0
     max_us = float("nan")
@@ -117,9 +112,14 @@ def parse_cyclictest_histogram(text: str) -> dict[str, float]:
             max_us = float(line.split(":")[1].split()[0])
         elif line.startswith("# Histogram Overflows"):
             overflows = int(line.split(":")[1].split()[0])
-    total = sum(counts.values()) + overflows
-    if total == 0:
+    if sum(counts.values()) + overflows == 0:
         raise ValueError("cyclictest printed no histogram")
+    return {"counts": counts, "overflows": overflows, "max_us": max_us,
+            **histogram_percentiles(counts, overflows)}
+
+
+def histogram_percentiles(counts: dict[int, int], overflows: int) -> dict[str, Any]:
+    total = sum(counts.values()) + overflows
     bins = np.array(sorted(counts))
     cum = np.cumsum([counts[b] for b in bins])
 
@@ -127,8 +127,7 @@ def parse_cyclictest_histogram(text: str) -> dict[str, float]:
         i = int(np.searchsorted(cum, q * total))
         return float(bins[i]) if i < bins.size else float(HIST_BINS_US)
 
-    return {"p50_us": pct(0.50), "p99_us": pct(0.99), "max_us": max_us, "samples": int(total),
-            "overflows": overflows}
+    return {"p50_us": pct(0.50), "p99_us": pct(0.99), "samples": int(total)}
 
 
 def measure_cyclictest(rate_hz: int, seconds: float, priority: int, cpu: int | None) -> dict[str, Any]:
@@ -156,42 +155,83 @@ def measure_cyclictest(rate_hz: int, seconds: float, priority: int, cpu: int | N
     return res
 
 
+def measure_rate(rate_hz: int, args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
+    """Ours and cyclictest's, interleaved in ``--repeat`` slices (alternating which goes
+    first) so both see the same noise of a shared host; the samples of the slices are pooled."""
+    repeat = max(1, int(args.repeat))
+    slice_s = args.seconds / repeat
+    ours: list[dict] = []
+    ct_counts: dict[int, int] = {}
+    ct_overflows, ct_max, ct_error, ct_cmd = 0, 0.0, None, None
+    for i in range(repeat):
+        for what in (("loop", "cyclictest") if i % 2 == 0 else ("cyclictest", "loop")):
+            print(f"bench loop: {rate_hz} Hz, {what} slice {i + 1}/{repeat} ({slice_s:g} s) ...",
+                  file=sys.stderr)
+            if what == "loop":
+                ours.append(measure_loop(rate_hz, slice_s, args.priority, args.controller,
+                                         args.mass_kg, args.cpu, args.record, out_dir))
+                continue
+            ct = measure_cyclictest(rate_hz, slice_s, args.priority, args.cpu)
+            if "error" in ct:
+                ct_error = ct["error"]
+                continue
+            for b, c in ct["counts"].items():
+                ct_counts[b] = ct_counts.get(b, 0) + c
+            ct_overflows += ct["overflows"]
+            ct_max = max(ct_max, ct["max_us"])
+            ct_cmd = ct["command"]
+    wake = np.concatenate([o["wake_ns"] for o in ours])
+    comp = np.concatenate([o["compute_ns"] for o in ours])
+    per = np.concatenate([o["period_ns"] for o in ours])
+    w50, w99, wmax = _percentiles_us(wake)
+    c50, c99, cmax = _percentiles_us(comp)
+    _, p99, pmax = _percentiles_us(per)
+    warnings = sorted({w for o in ours for w in o["rt_warnings"]})
+    row: dict[str, Any] = {
+        "wake_p50_us": w50, "wake_p99_us": w99, "wake_max_us": wmax,
+        "compute_p50_us": c50, "compute_p99_us": c99, "compute_max_us": cmax,
+        "period_p99_us": p99, "period_max_us": pmax,
+        "overruns": int(sum(o["overruns"] for o in ours)),
+        "cycles": int(sum(o["cycles"] for o in ours)),
+        "expected_cycles": int(sum(o["expected_cycles"] for o in ours)),
+        "state_during": ours[-1]["state_during"], "slices": repeat, "rt_warnings": warnings,
+        "sched_fifo": args.priority > 0 and not any("SCHED_FIFO" in w for w in warnings)}
+    if ct_counts or ct_overflows:
+        stats = histogram_percentiles(ct_counts, ct_overflows)
+        row.update(cyclictest_p50_us=stats["p50_us"], cyclictest_p99_us=stats["p99_us"],
+                   cyclictest_max_us=ct_max, cyclictest_samples=stats["samples"],
+                   cyclictest_command=ct_cmd)
+        row["ratio_p99"] = w99 / stats["p99_us"] if stats["p99_us"] > 0 else None
+    else:
+        row["cyclictest_error"] = ct_error
+        row["ratio_p99"] = None
+    row["meets_target"] = row["ratio_p99"] is not None and row["ratio_p99"] <= TARGET_RATIO
+    return row
+
+
 def run(args: argparse.Namespace) -> int:
     rates = [int(r) for r in str(args.rates).split(",") if r.strip()]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     results: dict[str, Any] = {
-        "tool": "shaketable bench loop", "seconds_per_measurement": args.seconds,
+        "tool": "shaketable bench loop", "seconds_per_tool_and_rate": args.seconds,
         "priority": args.priority, "controller": args.controller, "specimen_mass_kg": args.mass_kg,
         "cpu": args.cpu, "recording": bool(args.record), "target_ratio_p99": TARGET_RATIO,
         "host": {"machine": platform.machine(), "kernel": platform.release(),
-                 "python": platform.python_version(), "cpus": os.cpu_count()},
-        "method": "service loop (timer clock, real controller vs in-process plant) then "
-                  "cyclictest, sequentially, at the same period and priority",
+                 "python": platform.python_version(), "cpus": os.cpu_count(),
+                 "loadavg": list(os.getloadavg())},
+        "method": "service loop (timer clock, real controller vs in-process plant) and "
+                  "cyclictest at the same period and priority, interleaved in slices, pooled",
         "rates": {},
     }
     for rate in rates:
-        print(f"bench loop: {rate} Hz, service loop for {args.seconds:g} s ...", file=sys.stderr)
-        ours = measure_loop(rate, args.seconds, args.priority, args.controller, args.mass_kg,
-                            args.cpu, args.record, out.parent / "bench-runs")
-        print(f"bench loop: {rate} Hz, cyclictest for {args.seconds:g} s ...", file=sys.stderr)
-        ct = measure_cyclictest(rate, args.seconds, args.priority, args.cpu)
-        row = dict(ours)
-        if "error" in ct:
-            row["cyclictest_error"] = ct["error"]
-            row["ratio_p99"] = None
-        else:
-            row.update(cyclictest_p50_us=ct["p50_us"], cyclictest_p99_us=ct["p99_us"],
-                       cyclictest_max_us=ct["max_us"], cyclictest_samples=ct["samples"],
-                       cyclictest_command=ct["command"])
-            row["ratio_p99"] = (ours["wake_p99_us"] / ct["p99_us"]) if ct["p99_us"] > 0 else None
-        row["meets_target"] = row["ratio_p99"] is not None and row["ratio_p99"] <= TARGET_RATIO
-        results["rates"][str(rate)] = row
+        results["rates"][str(rate)] = measure_rate(rate, args, out.parent / "bench-runs")
     out.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
     for rate, row in results["rates"].items():
+        ratio = row["ratio_p99"]
         print(f"{rate} Hz: wake p99 {row['wake_p99_us']:.1f} us (cyclictest "
               f"{row.get('cyclictest_p99_us', float('nan')):.1f} us, ratio "
-              f"{row['ratio_p99'] if row['ratio_p99'] is not None else 'n/a'}), compute p99 "
+              f"{'n/a' if ratio is None else format(ratio, '.2f')}), compute p99 "
               f"{row['compute_p99_us']:.1f} us, overruns {row['overruns']}")
     print(f"wrote {out}")
     return 0
