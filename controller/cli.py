@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # name -> (module, one-line help).  The module provides add_arguments(p) and run(args).
@@ -98,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         print("shaketable: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:
-        if isinstance(exc, _user_error_types()):
+        if isinstance(exc, _user_error_types()) and not os.environ.get("SHAKETABLE_DEBUG"):
             print(f"shaketable {args.command}: error: {exc}", file=sys.stderr)
             return 2
         raise

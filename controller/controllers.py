@@ -89,6 +89,31 @@ def lyapunov_weight(A_m: np.ndarray, B_m: np.ndarray, q_diag: np.ndarray) -> tup
     return P, b / np.linalg.norm(b)
 
 
+def kp_box(params: ControllerParams) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Projection box ((lo, hi) for K_p[0] [1/s^2], (lo, hi) for K_p[1] [1/s]).
+
+    With the inner loop tracking r_d, the outer loop (Eq. 15) turns the generator of Eq. 9
+    into r'' + (2 xi0 w0 + K_p[1]) r' + (w0^2 + K_p[0]) r = K_g K_u u_m.  The lower bounds keep
+    that stiffness and damping at least ``outer_loop_min_fraction`` of the reference model's
+    (w_m^2, 2 zeta_m w_m), so no gain the adaptation reaches can destabilise the slow mode;
+    the ideal K_p* of Eq. 17 lies inside the box.
+    """
+    g, m = params.generator, params.mrac
+    w_m = 2.0 * math.pi * m.reference_centring_hz
+    f = m.outer_loop_min_fraction
+    lo1 = -g.omega0_rad_s**2 + f * w_m**2
+    lo2 = -2.0 * g.xi0 * g.omega0_rad_s + f * 2.0 * m.reference_centring_damping * w_m
+    return (lo1, m.kp_disp_max), (lo2, m.kp_vel_max)
+
+
+def ideal_kp(params: ControllerParams) -> tuple[float, float]:
+    """K_p* of Eq. 17 for an ideal inner loop: the generator becomes the reference model."""
+    g, m = params.generator, params.mrac
+    w_m = 2.0 * math.pi * m.reference_centring_hz
+    return (w_m**2 - g.omega0_rad_s**2,
+            2.0 * m.reference_centring_damping * w_m - 2.0 * g.xi0 * g.omega0_rad_s)
+
+
 class TwoLoopController(Controller):
     """Figure 4 with the outer loop on or off; see module docstring for the four kinds."""
 
@@ -151,7 +176,11 @@ class TwoLoopController(Controller):
             c[K.C_SIGMA] = mrac.sigma
             c[K.C_KP01], c[K.C_KP02], c[K.C_KU0] = mrac.kp0_disp, mrac.kp0_vel, mrac.ku0
             c[K.C_KUMIN], c[K.C_KUMAX] = m.ku_min, m.ku_max
-            c[K.C_KPMAX1], c[K.C_KPMAX2] = m.kp_abs_max_disp, m.kp_abs_max_vel
+            (lo1, hi1), (lo2, hi2) = kp_box(p)
+            c[K.C_KPMIN1], c[K.C_KPMAX1], c[K.C_KPMIN2], c[K.C_KPMAX2] = lo1, hi1, lo2, hi2
+            if not (lo1 <= mrac.kp0_disp <= hi1 and lo2 <= mrac.kp0_vel <= hi2):
+                raise ControllerError(f"initial K_p ({mrac.kp0_disp}, {mrac.kp0_vel}) outside the projection "
+                                      f"box [{lo1:.4g}, {hi1:.4g}] x [{lo2:.4g}, {hi2:.4g}]")
             c[K.C_NA] = 1.0 / m.normalisation_acc_m_s2**2
             c[K.C_ND] = 1.0 / m.normalisation_disp_m**2
             c[K.C_NV] = 1.0 / m.normalisation_vel_m_s**2

@@ -31,7 +31,8 @@ C_KP01, C_KP02, C_KU0 = 49, 50, 51
 C_KUMIN, C_KUMAX, C_KPMAX1, C_KPMAX2 = 52, 53, 54, 55
 C_NA, C_ND, C_NV, C_DZ, C_DT = 56, 57, 58, 59, 60
 C_KPF = 61                                                           # Delta-P feedback [V/Pa]
-N_C = 62
+C_KPMIN1, C_KPMIN2 = 62, 63                                          # lower projection bounds on K_p
+N_C = 64
 
 # -- state vector -------------------------------------------------------------------------
 S_R, S_RD = 0, 1                  # generator state: r_d [m], rdot_d [m/s]
@@ -94,11 +95,13 @@ def two_loop_step(s, c, a_des, x, a, dp):
             kp1 = s[S_KP1] + dt * (-c[C_GP1] * g * x - sig * (s[S_KP1] - c[C_KP01]))
             kp2 = s[S_KP2] + dt * (-c[C_GP2] * g * v_hat - sig * (s[S_KP2] - c[C_KP02]))
             ku = s[S_KU] + dt * (c[C_GU] * g * u_m - sig * (s[S_KU] - c[C_KU0]))
-            # Projection onto the gain box.
-            lim1 = c[C_KPMAX1]
-            lim2 = c[C_KPMAX2]
-            s[S_KP1] = lim1 if kp1 > lim1 else (-lim1 if kp1 < -lim1 else kp1)
-            s[S_KP2] = lim2 if kp2 > lim2 else (-lim2 if kp2 < -lim2 else kp2)
+            # Projection onto the gain box (see controller.controllers.kp_box).
+            hi1 = c[C_KPMAX1]
+            hi2 = c[C_KPMAX2]
+            lo1 = c[C_KPMIN1]
+            lo2 = c[C_KPMIN2]
+            s[S_KP1] = hi1 if kp1 > hi1 else (lo1 if kp1 < lo1 else kp1)
+            s[S_KP2] = hi2 if kp2 > hi2 else (lo2 if kp2 < lo2 else kp2)
             s[S_KU] = c[C_KUMAX] if ku > c[C_KUMAX] else (c[C_KUMIN] if ku < c[C_KUMIN] else ku)
         u_s = -(s[S_KP1] * x + s[S_KP2] * v_hat) + s[S_KU] * u_m    # Eq. 15
         s[S_EPS] = eps

@@ -50,6 +50,23 @@ TUNE_CASE = {"record": "nacc1", "mass_kg": 0.0}
 PENALTY_PCT = 1000.0
 
 
+def mrac_space(params: ControllerParams):
+    """MRAC_SPACE with the initial K_p kept inside the projection box (controllers.kp_box)."""
+    from controller.controllers import kp_box
+    (lo1, hi1), (lo2, hi2) = kp_box(params)
+    box = {"kp0_disp": (lo1, hi1), "kp0_vel": (lo2, hi2)}
+    out = []
+    for name, lo, hi, log in MRAC_SPACE:
+        if name in box:
+            lo, hi = max(lo, box[name][0]), min(hi, box[name][1])
+        out.append((name, lo, hi, log))
+    return tuple(out)
+
+
+def space_for(which: str, params: ControllerParams):
+    return mrac_space(params) if which == "mrac" else TVC_SPACE
+
+
 def decode(space, x) -> dict[str, float]:
     return {name: (10.0 ** v if log else float(v)) for (name, _, _, log), v in zip(space, x)}
 
@@ -77,7 +94,7 @@ def evaluate(which: str, x: np.ndarray) -> float:
     from controller.runner import run_case
     from drivers.sim import InProcessDriver
 
-    space = MRAC_SPACE if which == "mrac" else TVC_SPACE
+    space = space_for(which, _WORKER["params"])
     params = _with_candidate(_WORKER["params"], which, decode(space, x))
     kind = "mrac+tvc" if which == "mrac" else "tvc-tuned"
     ctrl = build_controller(kind, 1.0 / _WORKER["rate_hz"], params=params)
@@ -110,7 +127,7 @@ def tune_one(which: str, budget: int, seed: int, jobs: int, records_dir: str | N
     """Differential evolution with ``budget`` objective evaluations; returns (values, NRMS, evals)."""
     from scipy.optimize import differential_evolution
 
-    space = MRAC_SPACE if which == "mrac" else TVC_SPACE
+    space = space_for(which, load_controller_params())
     bounds = [(lo, hi) for _, lo, hi, _ in space]
     dim = len(space)
     popsize = 5

@@ -29,7 +29,7 @@ import scipy.linalg
 from scipy import signal
 
 from controller.api import build_controller
-from controller.controllers import C_OUT, lyapunov_weight, reference_model
+from controller.controllers import kp_box, ideal_kp, C_OUT, lyapunov_weight, reference_model
 from controller.params import MRACGains, TVCGains, load_controller_params
 from plant_sim.linear import specimen_stiffness_damping, table_state_space
 from plant_sim.params import load_plant_params
@@ -306,13 +306,25 @@ def test_projection_bounds(table_ahead):
     # One step of the huge rate lands on the box: K_u down when the table is ahead, up when
     # behind; K_p[0] up either way (e_y and y have opposite signs); K_p[1] untouched (v_hat = 0).
     assert ku == (m.ku_min if table_ahead else m.ku_max)
-    assert kp1 == m.kp_abs_max_disp and kp2 == huge.kp0_vel
+    (lo1, hi1), (lo2, hi2) = kp_box(PARAMS)
+    assert kp1 == hi1 and kp2 == huge.kp0_vel
     for k in range(1, 50):
         ctrl.step(x * (1 + 10 * k * DT), 0.0, 0.0)  # the table runs away at 0.5 m/s: v_hat != 0
         kp1, kp2, ku = ctrl.adaptive_gains
         assert m.ku_min <= ku <= m.ku_max
-        assert abs(kp1) <= m.kp_abs_max_disp and abs(kp2) <= m.kp_abs_max_vel
-    assert abs(kp2) == m.kp_abs_max_vel
+        assert lo1 <= kp1 <= hi1 and lo2 <= kp2 <= hi2
+    assert kp2 in (lo2, hi2)
+
+
+def test_projection_box_keeps_the_outer_loop_stable():
+    """The box's lower corner leaves the generator-plus-outer-loop polynomial Hurwitz, and the
+    ideal gains of Eq. 17 (a generator turned into the reference model) lie inside it."""
+    (lo1, hi1), (lo2, hi2) = kp_box(PARAMS)
+    g = PARAMS.generator
+    roots = np.roots([1.0, 2 * g.xi0 * g.omega0_rad_s + lo2, g.omega0_rad_s**2 + lo1])
+    assert np.all(roots.real < 0)
+    k1, k2 = ideal_kp(PARAMS)
+    assert lo1 < k1 < hi1 and lo2 < k2 < hi2
 
 
 def test_adaptation_pauses_while_the_command_saturates():

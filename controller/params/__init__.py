@@ -55,8 +55,9 @@ class MRACStructure:
     command_limit_v: float
     ku_min: float
     ku_max: float
-    kp_abs_max_disp: float
-    kp_abs_max_vel: float
+    kp_disp_max: float
+    kp_vel_max: float
+    outer_loop_min_fraction: float
     normalisation_acc_m_s2: float
     normalisation_disp_m: float
     normalisation_vel_m_s: float
