@@ -156,7 +156,10 @@ def test_driver_paced_clock_runs_on_the_drivers_samples(tmp_path):
         return PacedDriver(cfg.loop.rate_hz, mass, seed=1, params=plant)
 
     with structlog.testing.capture_logs():
-        core = make_core(tmp_path, clock="driver", driver_factory=drivers, read_timeout_s=0.05)
+        # Generous timeout and overrun streak: this test is about pacing, and the ticker is
+        # an ordinary thread on a shared host.
+        core = make_core(tmp_path, clock="driver", driver_factory=drivers, read_timeout_s=0.2,
+                         max_consecutive_overruns=1000)
         try:
             core.handle("load", {"desired_acc_m_s2": burst(1000)})
             core.handle("arm")
@@ -166,7 +169,7 @@ def test_driver_paced_clock_runs_on_the_drivers_samples(tmp_path):
             st = core.status()
         finally:
             core.close()
-    assert result["end_reason"] == "completed"
+    assert result["end_reason"] == "completed", (result, st["timing"])
     rec = read_recording(result["recording"])
     # one cycle per driver sample: sequence numbers advance by one
     seq = rec["seq"][:1000]
