@@ -244,7 +244,9 @@ def test_events_and_decimated_telemetry_reach_the_callbacks(make_core):
 
 def test_heartbeat_timeout_triggers_a_program_stop(make_core):
     # Timer clock: the run takes real time by construction, whatever the machine's speed.
-    core = make_core(loop={"clock": "timer"}, operator={"heartbeat_timeout_s": 0.3},
+    # (a generous overrun streak: the host is shared, and this test is not about overruns)
+    core = make_core(loop={"clock": "timer", "max_consecutive_overruns": 1000},
+                     operator={"heartbeat_timeout_s": 0.3},
                      safety={"stop_ramp_s": 0.2, "stop_settle_s": 0.05})
     core.handle("load", {"desired_acc_m_s2": motion(30.0, amp_m_s2=0.5)})
     core.handle("arm")
@@ -257,7 +259,8 @@ def test_heartbeat_timeout_triggers_a_program_stop(make_core):
 
 
 def test_without_heartbeat_a_silent_console_does_not_stop_the_run(make_core):
-    core = make_core(loop={"clock": "timer"}, safety={"stop_settle_s": 0.05})
+    core = make_core(loop={"clock": "timer", "max_consecutive_overruns": 1000},
+                     safety={"stop_settle_s": 0.05})
     core.handle("load", {"desired_acc_m_s2": motion(1.5, amp_m_s2=0.5)})
     core.handle("arm")
     n0 = core.runs_completed

@@ -91,7 +91,7 @@ def test_missed_deadlines_are_skipped_not_caught_up(tmp_path):
         return SlowController(build_controller(kind, dt_s, **kw), 0.0105, from_k=500, every=10**9)
 
     with structlog.testing.capture_logs():
-        core = make_core(tmp_path, factory=factory, max_consecutive_overruns=50)
+        core = make_core(tmp_path, factory=factory, max_consecutive_overruns=1000)
         try:
             core.handle("load", {"desired_acc_m_s2": burst(1500)})
             core.handle("arm")

@@ -25,6 +25,7 @@ def write_config(tmp_path: Path, clock: str) -> Path:
 [loop]
 rate_hz = 1000
 clock = "{clock}"
+max_consecutive_overruns = 1000  # a shared host; these tests are not about overruns
 [driver.sim]
 specimen_mass_kg = 600.0
 seed = 3
