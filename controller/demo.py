@@ -52,9 +52,9 @@ CONTROLLER_KINDS = ("tvc-paper", "tvc-tuned", "mrac", "mrac+tvc")
 
 #: Longest wait for a child to announce readiness [s] (the first start compiles numba kernels).
 START_TIMEOUT_S = 90.0
-#: Longest wait for a child to exit after SIGTERM before SIGKILL [s].  The service needs the
-#: longest: it ends a run in progress and closes its recording on the way out.
-STOP_TIMEOUT_S = {"service": 20.0, "plant-sim": 10.0, "can-bus": 5.0}
+#: Longest wait for a child to exit after SIGTERM before SIGKILL [s], by child name.  The
+#: service needs the longest: it ends a run in progress and closes its recording on the way out.
+STOP_TIMEOUT_S = {"service": 20.0, "plant simulator": 10.0, "can-bus": 5.0}
 #: After Ctrl-C during a run: how long the program stop (reference ramp-down) may take [s].
 STOP_RAMP_WAIT_S = 10.0
 
@@ -598,7 +598,7 @@ def run(args: argparse.Namespace) -> int:
     rc = 0
     interrupted = False
     try:
-        rc = _operate(args, console, run_dir, record_arg, dt_s, deadline, children, result)
+        _operate(args, console, run_dir, record_arg, dt_s, deadline, children, result)
     except (KeyboardInterrupt, _Interrupted) as exc:
         interrupted = True
         console.line(f"  interrupted ({str(exc) or 'Ctrl-C'}): stopping the run and the processes")
@@ -619,8 +619,11 @@ def run(args: argparse.Namespace) -> int:
         rc = 1
     finally:
         op = result.get("operator")
-        # A second Ctrl-C must not cut the shutdown short and leave processes behind.
+        # A second Ctrl-C (or a SIGTERM) must not cut the shutdown short and leave processes
+        # behind; it is bounded by the stop timeouts, and SIGKILL still works (pdeathsig).
         prev_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        for sig in old_handlers:
+            signal.signal(sig, signal.SIG_IGN)
         try:
             if op is not None:
                 try:
@@ -638,7 +641,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _operate(args: argparse.Namespace, console: Console, run_dir: Path, record_arg: str,
-             dt_s: float, deadline: float, children: list[Child], result: dict) -> int:
+             dt_s: float, deadline: float, children: list[Child], result: dict) -> None:
     """Start the processes, then act as the operator.  Children and the operator are put into
     ``children`` / ``result`` as soon as they exist, so the caller can always clean up."""
     total = 6
@@ -701,7 +704,7 @@ def _operate(args: argparse.Namespace, console: Console, run_dir: Path, record_a
     # 4. Arm (valve enabled in HOLD), then load the motion.
     t0 = time.monotonic()
     if state == "FAULT":
-        raise DemoError("the service started in FAULT: " + service.last_words())
+        raise DemoError(f"the service started in FAULT{op.fault_causes()} (log: {service.log_path})")
     op.check("arm")
     loaded = op.check("load", record=record_arg, scale=float(args.scale), controller=args.controller)
     console.step(4, total, "arm, load", f"{loaded.get('record')}: {loaded.get('duration_s', 0):.2f} s, "
@@ -737,7 +740,6 @@ def _operate(args: argparse.Namespace, console: Console, run_dir: Path, record_a
     result["final_state"] = state
     if trips or state == "FAULT" or ended.get("end_reason") not in ("completed", "stopped"):
         result["failed"] = f"the run ended {ended.get('end_reason')!r} in state {state}"
-    return 0
 
 
 def _graceful_stop(op: Operator | None, console: Console) -> None:
@@ -767,9 +769,8 @@ def _shutdown(children: list[Child], console: Console) -> None:
     t0 = time.monotonic()
     codes = []
     for c in reversed(children):
-        key = {"service": "service", "plant simulator": "plant-sim"}.get(c.name, "can-bus")
         try:
-            rc = c.stop(STOP_TIMEOUT_S[key])
+            rc = c.stop(STOP_TIMEOUT_S.get(c.name, 10.0))
         except Exception as exc:  # keep stopping the others
             rc = None
             console.line(f"        could not stop the {c.name} (pid {c.pid}): {exc}")
@@ -791,7 +792,11 @@ def _report(result: dict, run_dir: Path, console: Console, t_start: float) -> in
     rec_path = Path(rec)
     out = run_dir / "report"
     t0 = time.monotonic()
-    m = write_report(rec_path, out)
+    try:
+        m = write_report(rec_path, out)
+    except (ValueError, OSError) as exc:  # ReportError is a ValueError
+        console.line(f"shaketable demo: error: the report failed: {exc} (recording: {rec_path})")
+        return 1
     pngs = sorted(p.name for p in out.glob("*.png"))
     summary = {"metrics": m, "recording": str(rec_path), "report": str(out / "report.md"),
                "figures": [str(out / p) for p in pngs], "run_ended": result.get("ended"),

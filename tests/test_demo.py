@@ -228,21 +228,30 @@ def test_ctrl_c_during_the_run_stops_the_run_and_every_process(run_demo, tmp_pat
     (["--rate-hz", "500"], "invalid choice: 500"),
     (["--controller", "pid"], "invalid choice: 'pid'"),
 ])
-def test_bad_options_are_one_line_before_anything_starts(tmp_path, args, message):
-    r = subprocess.run([*_shaketable(), "demo", *args], cwd=tmp_path, capture_output=True,
-                       text=True, timeout=120)
-    assert r.returncode == 2, r.stdout + r.stderr
-    err = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert message in err[-1] and "Traceback" not in r.stderr, r.stderr
-    assert not (tmp_path / "demo-out").exists()  # no run folder, no process
+def test_bad_options_are_one_line_before_anything_starts(tmp_path, monkeypatch, capsys, args, message):
+    # In-process through the real router (the same code path as the console script, without
+    # a second of interpreter start-up per case).
+    from controller import cli
+
+    monkeypatch.chdir(tmp_path)
+    try:
+        rc = cli.main(["demo", *args])
+    except SystemExit as exc:  # argparse's own usage errors
+        rc = exc.code
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert rc == 2 and err, err
+    assert message in err[-1] and err[-1].startswith("shaketable demo: error: "), err
+    assert not (tmp_path / "demo-out").exists()  # no run folder, so no process either
 
 
 def test_a_text_record_without_units_names_the_options(tmp_path):
+    """The same through the console script, as a user sees it."""
     src = tmp_path / "rec.txt"
     np.savetxt(src, np.zeros(100))
     r = subprocess.run([*_shaketable(), "demo", "--record", str(src)], cwd=tmp_path,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--dt S and --units U" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 # -- the configs it writes --------------------------------------------------------------------
