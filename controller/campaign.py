@@ -27,7 +27,11 @@ from typing import Callable, Iterable
 import numpy as np
 
 MASSES_KG = (0.0, 600.0, 2500.0, 7500.0, 10000.0)
-SCALE_MARGIN = 0.9
+#: Extra margin on the feasibility check's largest scale.  The check assumes perfect tracking
+#: of the prepared motion; a real controller's table travels up to ~20 % further at low
+#: frequency (the reference model and the generator are high-passes, not pure integrators),
+#: and the service's supervisor stops 20 mm inside the stroke.
+SCALE_MARGIN = 0.8
 #: Cases whose traces feed the figures in the manner of the paper's Figures 6-10.
 FIGURE_CASES = {("northridge", 7500.0), ("taft", 7500.0)}
 #: Figure 10 is also run from neutral initial gains (see Case.cold_start).
