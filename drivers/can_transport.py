@@ -84,6 +84,60 @@ def open_bus(interface: str, channel, bitrate: int | None = None, **options):
                               f"{exc or type(exc).__name__}") from exc
 
 
+def _server_class():
+    """python-can-remote's server, with one fix: a client that vanishes (SIGKILL) must take its
+    bus with it.  In can_remote 0.3 the thread forwarding frames to a dead client dies on the
+    failed send before it shuts that client's bus down, so the client's periodic tasks -- the
+    master's heartbeat -- would go on for ever and nobody would notice the master is gone."""
+    from http.server import HTTPServer
+    from socketserver import ThreadingMixIn
+
+    from can_remote.server import ClientRequestHandler, RemoteServerProtocol
+    from can_remote.websocket import WebSocket, get_accept_key
+
+    class Protocol(RemoteServerProtocol):
+        def _send_to_client(self) -> None:
+            try:
+                while self.running:
+                    msg = self.bus.recv(0.5)
+                    if msg is not None:
+                        self.send_msg(msg)
+            except Exception:  # the client is gone
+                self.running = False
+            finally:
+                self.bus.shutdown()  # stops the client's periodic tasks
+
+    class Handler(ClientRequestHandler):
+        def start_websocket(self) -> None:
+            self.send_response(101)
+            self.send_header("Upgrade", "WebSocket")
+            self.send_header("Connection", "Upgrade")
+            self.send_header("Sec-WebSocket-Accept", get_accept_key(self.headers["Sec-WebSocket-Key"]))
+            offered = [p.strip() for p in self.headers.get("Sec-WebSocket-Protocol", "can.json.v1").split(",")]
+            protocol = "can.binary+json.v1" if "can.binary+json.v1" in offered else "can.json.v1"
+            self.send_header("Sec-WebSocket-Protocol", protocol)
+            self.end_headers()
+            proto = Protocol(self.server.config, WebSocket(None, protocol, sock=self.request))
+            self.server.clients.append(proto)
+            try:
+                proto.run()
+            except Exception:  # the client vanished mid-frame: nothing to tell it
+                pass
+            finally:
+                self.server.clients.remove(proto)
+                proto.bus.shutdown()
+
+    class Server(ThreadingMixIn, HTTPServer):
+        daemon_threads = True
+
+        def __init__(self, host: str, port: int, **config):
+            self.config = config
+            self.clients = []
+            HTTPServer.__init__(self, (host, port), Handler)
+
+    return Server
+
+
 class RemoteBusServer:
     """A python-can-remote server hosting one ``virtual`` bus, in a thread of this process.
 
@@ -92,10 +146,8 @@ class RemoteBusServer:
     """
 
     def __init__(self, channel: str = "shaketable"):
-        from can_remote.server import RemoteServer
-
         _quiet_can_remote()
-        self._server = RemoteServer(LOOPBACK, 0, interface="virtual", channel=channel)
+        self._server = _server_class()(LOOPBACK, 0, interface="virtual", channel=channel)
         self.url = f"ws://{LOOPBACK}:{self._server.server_port}/"
         self._thread = threading.Thread(target=self._server.serve_forever, kwargs={"poll_interval": 0.05},
                                         name="can-remote-server", daemon=True)

@@ -247,6 +247,7 @@ class HilSimulator(Transmitter):
         for n in self.nodes:
             if now >= n.next_hb_t:
                 n.send_heartbeat(now)
+        self.valve.check_rpdo(now)
         if self.valve.check_master(now):
             self.counters["master_lost"] += 1
             if self.mode == "lockstep":

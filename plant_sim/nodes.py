@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import random
 import struct
+import time
 from typing import Callable
 
 from drivers.canopen import protocol as P
@@ -353,7 +354,11 @@ class ValveNode(CanNode):
         self._hb_last_t = 0.0
         self._hb_monitoring = False
         self.lost_master = False
+        self._rpdo_deadline_s = 0.0
+        self._rpdo_t = 0.0
+        self._rpdo_seen = False
         s = self.store
+        s.on_write[(0x1400, 5)] = self._set_rpdo_deadline
         s.on_read[(0x6041, 0)] = lambda: self.state.status_word
         s.on_write[(0x6040, 0)] = self._sdo_control_word
         s.on_write[(0x6300, 1)] = lambda v: setattr(self, "_sp_rx", v)
@@ -365,8 +370,13 @@ class ValveNode(CanNode):
         self._hb_timeout_s = (entry & 0xFFFF) * 1e-3
         self._hb_monitoring = False  # CiA 301: monitoring starts with the first heartbeat
 
+    def _set_rpdo_deadline(self, ms: int) -> None:
+        self._rpdo_deadline_s = ms * 1e-3
+        self._rpdo_seen = False  # monitoring starts with the next RPDO
+
     def reset_communication(self) -> None:
         self._set_consumer(self.store.values[(0x1016, 1)])
+        self._set_rpdo_deadline(self.store.values[(0x1400, 5)])
 
     def reset_application(self) -> None:
         super().reset_application()
@@ -403,6 +413,21 @@ class ValveNode(CanNode):
             self.emcy(P.EMCY_PDO_LENGTH, P.ERROR_REGISTER_COMMUNICATION)
             return
         self._cw_rx, self._sp_rx = P.VALVE_RPDO.unpack_from(msg.data)
+        self._rpdo_t = time.monotonic()
+        self._rpdo_seen = True
+
+    def check_rpdo(self, now: float) -> bool:
+        """RPDO deadline monitoring (CiA 301 event timer 0x1400.5): an ACTIVE valve whose
+        master stopped sending setpoints (a hung loop) makes its fault reaction to hold."""
+        if not (self._rpdo_seen and self._rpdo_deadline_s > 0 and self.state is P.ValveState.ACTIVE
+                and self.nmt_state == P.NmtState.OPERATIONAL and now - self._rpdo_t > self._rpdo_deadline_s):
+            return False
+        self._rpdo_seen = False
+        _log.warning("valve node %d: no RPDO for %.0f ms, fault reaction to hold", self.node_id,
+                     1e3 * (now - self._rpdo_t))
+        self.state = P.fault(self.state)
+        self.emcy(P.EMCY_RPDO_TIMEOUT, P.ERROR_REGISTER_GENERIC | P.ERROR_REGISTER_COMMUNICATION)
+        return True
 
     def valve_command_counts(self) -> int:
         """At SYNC: run the state machine on the latest control word and return the spool

@@ -206,3 +206,33 @@ def test_realtime_mode_sync_driven(server):
     assert not d.lockstep and not d.paces_loop
     assert rows[-1].disp_m > rows[0].disp_m + 1e-3     # +0.5 V drives the table positive
     assert rows[-1].t_s > rows[0].t_s
+
+
+def test_a_hung_loop_in_real_time_is_caught_by_the_valves_rpdo_deadline(server):
+    """The heartbeat comes from the bus's periodic task and outlives a hung loop; the valve's
+    RPDO deadline monitoring (0x1400.5) is what holds the table then."""
+    with HilProcess(server.url, mode="realtime", seed=8) as sim:
+        d = master(server.url, lockstep=False, rpdo_timeout_ms=30)
+        net = canopen.Network(open_bus("remote", server.url))
+        net.connect()
+        try:
+            d.open()
+            d.enable()
+            for _ in range(200):
+                d.read(0.05)
+                d.write(0.3)
+                time.sleep(0.001)
+            valve = net.add_node(1, str(P.EDS_VALVE))
+            assert valve.sdo[0x6041].raw == P.ValveState.ACTIVE.status_word
+            time.sleep(0.5)                      # the loop hangs: no SYNC, no RPDO; heartbeat goes on
+            assert valve.sdo[0x6041].raw == P.ValveState.FAULT.status_word
+            assert valve.sdo[0x1400][5].raw == 30
+            deadline = time.monotonic() + 2.0
+            while "0x8250" not in str(d.health()["fault"]):
+                assert time.monotonic() < deadline, d.health()
+                time.sleep(0.05)
+            with pytest.raises(DriverIOError, match="EMCY 0x8250"):
+                d.read(0.05)
+        finally:
+            d.close()
+            net.disconnect()

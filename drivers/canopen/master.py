@@ -93,6 +93,10 @@ class CanOpenDriver(Driver):
         per SDO request at start-up (one retry).
     hold_setpoint_v
         written to the valve's 0x6314 hold setpoint.
+    rpdo_timeout_ms
+        the valve's RPDO deadline monitoring (0x1400.5 event timer) in real time: an ACTIVE
+        valve that gets no setpoint for this long (a hung loop) holds.  Off (0) in lockstep,
+        where time stands still between SYNCs.
     disp_limit_m, acc_limit_m_s2, dp_limit_pa
         a decoded process value beyond these is a corrupt frame (counted, channel invalid);
         the defaults are the sensor ranges of plant_sim/params.toml.
@@ -108,7 +112,8 @@ class CanOpenDriver(Driver):
                  lockstep_timeout_s: float = 2.0, sdo_timeout_s: float = 0.3,
                  hold_setpoint_v: float = 0.0, command_limit_v: float = 10.0,
                  disp_limit_m: float = 0.25, acc_limit_m_s2: float = 39.2266,
-                 dp_limit_pa: float = 21.0e6, bus_options: dict | None = None):
+                 dp_limit_pa: float = 21.0e6, rpdo_timeout_ms: int = 20,
+                 bus_options: dict | None = None):
         super().__init__(rate_hz, command_limit_v)
         ids = (valve_node_id, lvdt_node_id, accel_node_id, master_node_id)
         if len(set(ids)) != 4 or not all(1 <= i <= 127 for i in ids):
@@ -127,6 +132,9 @@ class CanOpenDriver(Driver):
         self.lockstep_timeout_s = float(lockstep_timeout_s)
         self.sdo_timeout_s = float(sdo_timeout_s)
         self.hold_setpoint_v = float(hold_setpoint_v)
+        if not 0 <= rpdo_timeout_ms <= 0xFFFF:
+            raise DriverOpenError(f"rpdo_timeout_ms must be in 0..65535, got {rpdo_timeout_ms}")
+        self.rpdo_timeout_ms = int(rpdo_timeout_ms)
         self.bus_options = dict(bus_options or {})
         self.period_s = 1.0 / self.rate_hz
         self.valve = _NodeInfo(valve_node_id, "valve", P.EDS_VALVE, P.PROFILE_CIA408, _BIT_VALVE)
@@ -140,6 +148,7 @@ class CanOpenDriver(Driver):
         self._rx_lock = threading.Lock()
         self._hb_stop = threading.Event()
         self._hb_thread: threading.Thread | None = None
+        self._hb_task = None
         self._reset_cyclic_state()
 
     # -- state ---------------------------------------------------------------------------
@@ -262,6 +271,7 @@ class CanOpenDriver(Driver):
         if n is self.valve:
             sdo[0x1016][1].raw = P.heartbeat_consumer_entry(self.master_node_id, self.heartbeat_timeout_ms)
             sdo[0x6314][1].raw = wire.encode_valve(self.hold_setpoint_v)
+            sdo[0x1400][5].raw = 0 if self.lockstep else self.rpdo_timeout_ms
             state = P.ValveState.from_status_word(sdo[0x6041].raw)
             if state is P.ValveState.FAULT:
                 # Reset is the rising edge of control word bit R (TR11).
@@ -323,28 +333,39 @@ class CanOpenDriver(Driver):
             if bus is not None:
                 bus.shutdown()
 
-    # -- heartbeat producer (its own thread: it must beat while the loop is idle) -----------
+    # -- heartbeat producer ----------------------------------------------------------------
+    # The heartbeat is a periodic transmit task of the bus (SocketCAN: the kernel's broadcast
+    # manager; remote: the server), so a GIL stall in this process (a numba compile, a long
+    # command) cannot starve it; it stops when the process or its bus connection dies.  A hung
+    # *loop* is caught elsewhere: no SYNC, no motion in lockstep, and the valve's RPDO deadline
+    # monitoring in real time.  A small thread processes incoming heartbeats/EMCYs while the
+    # loop is idle, so node loss is noticed between runs too.
     def _start_heartbeat(self) -> None:
+        period = self.heartbeat_period_ms * 1e-3
+        try:
+            self._hb_task = self._bus.send_periodic(self._hb_msg, period)
+        except Exception as exc:
+            raise DriverOpenError(f"cannot start the master heartbeat on {self.channel}: {exc}") from exc
         self._hb_stop.clear()
-        self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="canopen-heartbeat", daemon=True)
+        self._hb_thread = threading.Thread(target=self._idle_rx_loop, name="canopen-idle-rx", daemon=True)
         self._hb_thread.start()
 
     def _stop_heartbeat(self) -> None:
+        task, self._hb_task = getattr(self, "_hb_task", None), None
+        if task is not None:
+            try:
+                task.stop()
+            except Exception:
+                pass
         self._hb_stop.set()
         if self._hb_thread is not None:
             self._hb_thread.join(2.0)
             self._hb_thread = None
 
-    def _heartbeat_loop(self) -> None:
+    def _idle_rx_loop(self) -> None:
         period = self.heartbeat_period_ms * 1e-3
-        due = time.monotonic()
-        while not self._hb_stop.is_set():
-            try:
-                self._bus.send(self._hb_msg)
-            except Exception as exc:  # the loop's next read reports the transport failure
-                self._fault = self._fault or f"CAN transport failed sending heartbeat: {exc}"
-            # While the loop is idle nobody reads: process heartbeats/EMCYs here so node loss is
-            # still noticed.  Never contend with a running loop (non-blocking acquire).
+        while not self._hb_stop.wait(period):
+            # Never contend with a running loop (non-blocking acquire, only when reads stopped).
             if time.monotonic() - self._last_read_t > 2 * period and self._rx_lock.acquire(blocking=False):
                 try:
                     self._drain()
@@ -352,11 +373,6 @@ class CanOpenDriver(Driver):
                     self._fault = self._fault or str(exc)
                 finally:
                     self._rx_lock.release()
-            due += period
-            now = time.monotonic()
-            if due < now:  # overrun: skip missed beats instead of bursting
-                due = now + period
-            self._hb_stop.wait(due - now)
 
     # -- cyclic path ------------------------------------------------------------------------
     def _recv(self, timeout_s: float):

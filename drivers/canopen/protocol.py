@@ -188,6 +188,7 @@ EMCY_STRUCT = struct.Struct("<HB5s")
 EMCY_NO_ERROR = 0x0000
 EMCY_GENERIC = 0x1000
 EMCY_PDO_LENGTH = 0x8210          # PDO not processed due to length error
+EMCY_RPDO_TIMEOUT = 0x8250        # RPDO deadline (0x1400.5 event timer) expired
 EMCY_HEARTBEAT = 0x8130           # life guard or heartbeat error
 EMCY_BUS_OFF_RECOVERED = 0x8140   # recovered from bus-off
 EMCY_SYNC_LENGTH = 0x8240         # unexpected SYNC data length
