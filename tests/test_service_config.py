@@ -56,9 +56,11 @@ def test_defaults_are_valid_and_frozen():
     ({"safety": {"interlock_action": "ignore"}}, "safety.interlock_action", "must be one of"),
     ({"recording": {"flush_interval_s": 5.0}}, "recording.flush_interval_s", "must be <= 1"),
     ({"operator": {"command_endpoint": "tcp://0.0.0.0:5555"}}, "operator.command_endpoint",
-     "loopback only"),
+     "requires CURVE keys"),
     ({"operator": {"telemetry_endpoint": "tcp://192.168.1.2:5556"}}, "operator.telemetry_endpoint",
-     "loopback only"),
+     "requires CURVE keys"),
+    ({"operator": {"command_endpoint": "udp://127.0.0.1:5555"}}, "operator.command_endpoint",
+     "must be tcp://HOST:PORT"),
     ({"operator": {"command_endpoint": "tcp://127.0.0.1:99999"}}, "operator.command_endpoint",
      "port must be"),
     ({"operator": {"telemetry_rate_hz": 10.0}}, "operator.telemetry_rate_hz", "must be >= 50"),
@@ -154,3 +156,11 @@ def test_backend_options_are_checked_against_the_driver_at_start():
                          "loop": {"rate_hz": 2000}})
     drv = build_driver(ok, plant, 0.0)
     assert drv.rate_hz == 2000 and not drv.is_open
+
+
+def test_non_loopback_endpoint_is_accepted_with_curve_keys():
+    """A console on another PC is allowed once CURVE is configured (the bind is then authenticated)."""
+    cfg = C.parse_config({"operator": {"command_endpoint": "tcp://0.0.0.0:5555",
+                                     "curve_secret_key_path": "/etc/shaketable/server.key_secret",
+                                     "curve_authorized_dir": "/etc/shaketable/clients"}})
+    assert cfg.operator.command_endpoint == "tcp://0.0.0.0:5555"

@@ -186,7 +186,7 @@ class RecordingConfig:
 
 @dataclass(frozen=True)
 class OperatorConfig:
-    """[operator] the ZeroMQ operator interface (loopback only)."""
+    """[operator] the ZeroMQ operator interface (loopback unless CURVE keys are configured)."""
 
     command_endpoint: str = _key("tcp://127.0.0.1:5555", "", "REP/ROUTER command socket",
                                  loopback=True)
@@ -295,12 +295,15 @@ def _check_range(key: str, f: dataclasses.Field, v: Any) -> None:
 
 
 def _check_loopback(key: str, endpoint: str) -> None:
-    # Operator sockets never leave the machine: tcp only on 127.0.0.1, or ipc/inproc.
+    """Endpoint syntax: tcp://HOST:PORT (PORT 1..65535 or *), ipc:// or inproc://.
+
+    Whether a non-loopback HOST is allowed depends on CURVE being configured, which is a
+    cross-key check (:func:`_cross_checks`).
+    """
     if endpoint.startswith(("ipc://", "inproc://")):
         return
-    if not endpoint.startswith("tcp://127.0.0.1:"):
-        raise ConfigError(key, f"must be tcp://127.0.0.1:PORT, ipc:// or inproc:// "
-                               f"(loopback only), got {endpoint!r}")
+    if not endpoint.startswith("tcp://") or ":" not in endpoint[len("tcp://"):]:
+        raise ConfigError(key, f"must be tcp://HOST:PORT, ipc:// or inproc://, got {endpoint!r}")
     port = endpoint.rsplit(":", 1)[1]
     # "*" asks ZeroMQ for any free port (tests, several services on one host).
     if not (port == "*" or (port.isdigit() and 0 < int(port) < 65536)):
@@ -350,6 +353,14 @@ def _cross_checks(cfg: ServiceConfig) -> None:
         raise ConfigError("safety.stale_timeout_s",
                           f"must be >= 2 periods ({2e3 * period_s:g} ms at {lp.rate_hz} Hz)")
     op = cfg.operator
+    from controller.service.server import endpoint_is_local
+    curve = bool(op.curve_secret_key_path and op.curve_authorized_dir)
+    for name in ("command_endpoint", "telemetry_endpoint"):
+        ep = getattr(op, name)
+        if not endpoint_is_local(ep) and not curve:
+            # Loopback by default; another address exposes the rig's controls to a network.
+            raise ConfigError(f"operator.{name}", f"{ep!r} is not loopback: binding it requires CURVE keys "
+                              "(operator.curve_secret_key_path and operator.curve_authorized_dir)")
     if op.command_endpoint == op.telemetry_endpoint and not op.command_endpoint.endswith(":*"):
         raise ConfigError("operator.telemetry_endpoint", "must differ from operator.command_endpoint")
 
