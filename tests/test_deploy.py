@@ -82,17 +82,20 @@ def test_can_configs_build_their_driver(path):
     assert not d.is_open
 
 
-def test_daq_config_keys_match_the_daq_driver():
+def test_daq_config_builds_its_driver():
+    """The [driver.daq] keys are DaqDriver's (constructing it does not import nidaqmx), and
+    the card paces the loop, so the example uses the `driver` clock."""
+    from controller.service.core import build_driver
+    from plant_sim.params import load_plant_params
+
     cfg = C.load_config(DEPLOY / "config" / "rig-daq.toml")
     assert cfg.driver.backend == "daq" and cfg.driver.daq
-    try:
-        from drivers import get_driver_class
-        cls = get_driver_class("daq")
-    except Exception as exc:  # the driver module is not written yet
-        pytest.skip(f"drivers.daq.DaqDriver is not available ({exc}); keys not checked")
-    params = inspect.signature(cls).parameters
-    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        assert set(cfg.driver.daq) <= set(params), set(cfg.driver.daq) - set(params)
+    from drivers import get_driver_class
+    params = inspect.signature(get_driver_class("daq")).parameters
+    assert set(cfg.driver.daq) <= set(params), set(cfg.driver.daq) - set(params)
+    d = build_driver(cfg, load_plant_params(), 0.0)
+    # What the service asks of a driver for clock = "driver": its read waits for the hardware.
+    assert cfg.loop.clock == "driver" and d.paces_loop and not d.lockstep and not d.is_open
 
 
 @pytest.mark.parametrize("path", PLANT_SIM_CONFIGS, ids=lambda p: p.name)
