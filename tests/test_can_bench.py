@@ -1,0 +1,24 @@
+"""``shaketable bench can`` runs end to end and writes every documented figure (values are
+not judged: the machine is noisy and no test depends on its speed)."""
+
+from __future__ import annotations
+
+import json
+
+from controller import cli
+
+
+def test_bench_can_writes_all_figures(tmp_path):
+    out = tmp_path / "bench.json"
+    assert cli.main(["bench", "can", "--out", str(out), "--cycles", "300", "--realtime-s", "0.3"]) == 0
+    r = json.loads(out.read_text())
+    for key in ("cycle_us_p50", "cycle_us_p99", "round_trip_us_p50", "round_trip_us_p99",
+                "lockstep_cycles_per_s"):
+        assert r[key] > 0, key
+    assert r["cycle_us_p50"] <= r["cycle_us_p99"]
+    for transport in ("remote", "virtual"):
+        t = r["transports"][transport]
+        assert t["cycle_us"]["n"] == 300 and t["round_trip_us"]["p50"] > 0
+    rt = r["realtime_1khz"]
+    assert rt["cycles"] == 300 and rt["achieved_rate_hz"] > 0 and rt["wake_latency_us"]["n"] == 300
+    assert rt["simulator_syncs"] > 0
