@@ -394,6 +394,8 @@ class ValveNode(CanNode):
         old = self.state
         self.state = P.next_state(self.state, self._cw_rx, self._cw_prev)
         self._cw_prev = self._cw_rx
+        if self.state is P.ValveState.ACTIVE and old is not P.ValveState.ACTIVE:
+            self._rpdo_t = time.monotonic()  # the deadline runs from activation at the earliest
         if old is P.ValveState.FAULT and self.state is not P.ValveState.FAULT:
             self.lost_master = False
             self.emcy(P.EMCY_NO_ERROR, 0)  # error reset (CiA 301 7.2.7.1)
