@@ -33,6 +33,19 @@ def load_run(path: Path) -> dict:
     n = rec["t_s"].size
     if n == 0:
         raise ReportError(f"{path}: the recording holds no samples")
+    # The metrics cover the played motion only: the RUNNING rows, not the stop ramp or the
+    # post-trip tail, so a report equals the campaign's figure for the same case.
+    codes = rec["attrs"].get("state_codes") or {}
+    running = codes.get("running", codes.get("RUNNING"))
+    if running is not None:
+        keep = rec["state"] == running
+        if not keep.any():
+            raise ReportError(f"{path}: the recording holds no RUNNING samples")
+        per_cycle = {name for name, value in rec.items()
+                     if isinstance(value, np.ndarray) and value.shape[:1] == (n,)}
+        for name in per_cycle:
+            rec[name] = rec[name][keep]
+        rec["signals"] = {k: v[keep] for k, v in rec["signals"].items()}
     return rec
 
 
@@ -53,6 +66,7 @@ def write_report(path: Path, out: Path) -> dict:
     """Write metrics.json, report.md and figures for recording ``path`` into ``out``."""
     from controller import figures as F
 
+    path = Path(path)
     rec = load_run(path)
     metrics = summarize_recording(rec)
     out.mkdir(parents=True, exist_ok=True)

@@ -68,9 +68,13 @@ class DemoRun:
         self.token = uuid.uuid4().hex
         self.cwd = tmp_path
         env = dict(os.environ, **{MARKER: self.token})
+        # A runner that started the suite in the background (nohup, `cmd &`) hands its
+        # children SIGINT ignored, and Python keeps an inherited SIG_IGN; the Ctrl-C test
+        # needs the demo to see SIGINT as a terminal user's demo would.
         self.proc = subprocess.Popen([*_shaketable(), "demo", *args], cwd=tmp_path, env=env,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     start_new_session=True)
+                                     start_new_session=True,
+                                     preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         self.lines: list[str] = []
 
     def read_until(self, pattern: str, timeout_s: float) -> str | None:

@@ -124,3 +124,24 @@ def test_a_real_record_in_lockstep_equals_the_campaign(service, shared_dir):
     rec = read_recording(last["recording"])
     n = running_rows(rec, ref, last)
     np.testing.assert_allclose(rec["acc_m_s2"][:n], ref["acc_m_s2"][:n], rtol=0, atol=1e-9)
+
+
+def test_report_of_a_lockstep_recording_gives_the_campaigns_metrics(service, tmp_path):
+    """`shaketable report` on a service recording computes the campaign's numbers for the
+    same case: its metrics cover the RUNNING rows only, not the stop settle that follows."""
+    from controller.report import write_report
+
+    case = Case("nacc2", 600.0, "mrac+tvc")
+    row = run_one(case)
+    client = service(case.seed)
+    client.check("load", record="nacc2", mass_kg=600.0, controller="mrac+tvc")
+    client.check("arm")
+    last = wait_run_end(client, client.check("start")["run_id"])
+    assert last["end_reason"] == "completed"
+    rec = read_recording(last["recording"])
+    assert np.count_nonzero(rec["state"] != rec["attrs"]["state_codes"]["RUNNING"]) > 0  # settle rows exist
+    metrics = write_report(last["recording"], tmp_path / "report")
+    for key in ("nrms_time_pct", "freq_error", "peak_error_pct"):
+        assert metrics[key] == pytest.approx(row[key], rel=1e-9, abs=1e-12), key
+    assert (tmp_path / "report" / "report.md").exists()
+    assert (tmp_path / "report" / "overview.png").stat().st_size > 10_000
