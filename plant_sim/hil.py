@@ -434,7 +434,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate-hz", type=float, help="plant rate [Hz] (= the controller's SYNC rate)")
     p.add_argument("--specimen-mass-kg", type=float, help="specimen mass on the table [kg]")
     p.add_argument("--stats-out", help="write counters and timing figures here (JSON) on exit")
-    p.add_argument("--log-level", default="WARNING")
+    p.add_argument("--log-level", default="WARNING",
+                   help="log level of the simulator (DEBUG, INFO, WARNING, ERROR; default WARNING)")
 
 
 def build(cfg: dict):
