@@ -176,16 +176,17 @@ def parse_plant_params(data: Mapping[str, Any], origin: str = "<dict>") -> Plant
     return PlantParams(**parse_valued_sections(data, _SECTION_TYPES, origin, may_be_zero=_MAY_BE_ZERO))
 
 
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file; errors name the file (ParamsError)."""
+def read_toml(path: str | Path, error: type[Exception] = ParamsError,
+              what: str = "parameters") -> dict[str, Any]:
+    """Read a TOML file; an unreadable or invalid file raises ``error`` naming the file."""
     p = Path(path)
     try:
         with open(p, "rb") as fh:
             return tomllib.load(fh)
     except OSError as exc:
-        raise ParamsError(f"{p}: cannot read parameters ({exc.strerror})") from None
+        raise error(f"{p}: cannot read {what} ({exc.strerror or exc})") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ParamsError(f"{p}: not valid TOML ({exc})") from None
+        raise error(f"{p}: not valid TOML ({exc})") from None
 
 
 def load_plant_params(path: str | Path | None = None) -> PlantParams:

@@ -14,11 +14,11 @@ from __future__ import annotations
 import functools
 import math
 import os
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 from controller.motion.records import GroundMotion, RecordError, read_at2, read_csv, read_text, unit_factor_m_s2
+from plant_sim.params import read_toml
 
 MANIFEST_PATH = Path(__file__).with_name("manifest.toml")
 RECORDS_DIR_ENV = "SHAKETABLE_RECORDS_DIR"
@@ -77,13 +77,7 @@ def _entry(origin: str, name: str, table: dict) -> ManifestEntry:
 def load_manifest(path: str | Path | None = None) -> dict[str, ManifestEntry]:
     """The manifest's entries by name (default: the shipped ``manifest.toml``); validated."""
     p = Path(path) if path is not None else MANIFEST_PATH
-    try:
-        with open(p, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise RecordError(f"{p}: cannot read the motion manifest ({exc.strerror or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise RecordError(f"{p}: not valid TOML ({exc})") from None
+    data = read_toml(p, RecordError, "the motion manifest")
     records = data.get("records")
     if not isinstance(records, dict) or set(data) != {"records"}:
         raise RecordError(f"{p}: the manifest holds exactly one table, [records.<name>]")
