@@ -219,3 +219,24 @@ def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_r
             assert max(abs(v) for v in vel) < 2000        # < 2 mm/s: the table is at rest
         finally:
             net.disconnect()
+
+
+def test_a_node_missing_at_start_up_is_named_and_the_service_stays_idle(bus_server, service):
+    """No simulator on the bus: the driver's open fails naming the node id; the service
+    stays IDLE (nothing moved, nothing to latch), says why in its status, and refuses to arm
+    with the same reason until the node answers."""
+    from controller.service.client import CommandRefused
+
+    c, core = service({"backend": "can", "can": can_table(bus_server.url)})
+    deadline = time.monotonic() + 60
+    while not (c.check("status").get("driver") or {}).get("open_error"):
+        assert time.monotonic() < deadline, "the failed open was not reported"
+        time.sleep(0.1)
+    st = c.check("status")
+    assert st["state"] == "IDLE"
+    assert "CAN node 1" in st["driver"]["open_error"]
+    with pytest.raises(CommandRefused) as exc:
+        c.check("arm")
+    assert exc.value.code == "driver_unavailable" and "CAN node 1" in str(exc.value)
+    assert c.check("status")["state"] == "IDLE"
+    assert c.check("ping") is not None   # the service keeps answering

@@ -459,6 +459,8 @@ class ServiceCore:
             out["driver"] = self.driver.health()
         except Exception as exc:
             out["driver"] = {"error": str(exc)}
+        if lp.driver_open_error:
+            out["driver"]["open_error"] = lp.driver_open_error
         if run is not None:
             out["run"] = {"run_id": run.run_id, "k": run.controller.k,
                           "n_samples": run.controller.n_samples, "rows": run.rows,

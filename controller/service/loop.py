@@ -269,6 +269,7 @@ class ControlLoop:
         self.rt_warnings: list[str] = []
         self.thread: threading.Thread | None = None
         self.crashed: str | None = None
+        self.driver_open_error: str | None = None
         self._settle_left = 0
         self._post_trip_left = -1
         self._shutdown = False
@@ -306,11 +307,10 @@ class ControlLoop:
             self.rt_warnings = apply_realtime(*self.rt, period_s=self.period_ns / 1e9)
         for w in self.rt_warnings:
             self._emit({"event": "rt_setup_warning", "message": w})
-        try:
-            self.driver.open()
-        except DriverError as exc:
-            self._emit({"event": "driver_open_failed", "message": str(exc)})
-            self._interlock(Cause.DRIVER, f"driver open failed: {exc}")
+        # A driver that cannot open (a CAN node missing at start-up, an absent DAQ card)
+        # leaves the service IDLE with the reason on record: nothing moved, so there is no
+        # fault to latch.  The loop idles without reading until `arm` opens the driver.
+        self._try_open_driver()
         try:
             if self.clock == "timer":
                 self._run_timer()
@@ -329,6 +329,31 @@ class ControlLoop:
             self._close_driver()
             sys.setswitchinterval(switch_interval_s)
 
+    def _try_open_driver(self) -> bool:
+        """Open the driver if it is closed; on failure keep the reason and say so once."""
+        if self.driver.is_open:
+            return True
+        try:
+            self.driver.open()
+        except DriverError as exc:
+            msg = str(exc)
+            if msg != self.driver_open_error:
+                self._emit({"event": "driver_open_failed", "message": msg})
+            self.driver_open_error = msg
+            return False
+        self.driver_open_error = None
+        return True
+
+    def _idle_without_driver(self) -> bool:
+        """While the driver is closed only requests are served (no read, no supervision)."""
+        if self.driver.is_open:
+            return False
+        try:
+            self._apply(self.mailbox.get(timeout=0.05))
+        except queue.Empty:
+            pass
+        return True
+
     def _run_timer(self) -> None:
         period = self.period_ns
         spin = self.spin_ns
@@ -338,6 +363,10 @@ class ControlLoop:
         due = mono() + period
         prev_wake = due - period
         while not self._shutdown:
+            if self._idle_without_driver():
+                due = mono() + period
+                prev_wake = due - period
+                continue
             rem = due - mono()
             if rem > spin:
                 sleep((rem - spin) * 1e-9)
@@ -364,6 +393,9 @@ class ControlLoop:
         mono = time.monotonic_ns
         prev_wake = mono()
         while not self._shutdown:
+            if self._idle_without_driver():
+                prev_wake = mono()
+                continue
             self._poll()
             sample, err = self._read()
             wake = mono()
@@ -734,6 +766,8 @@ class ControlLoop:
         if op in ("arm", "disarm", "start", "stop", "reset"):
             check_command(state, op)
         if op == "arm":
+            if not self._try_open_driver():
+                raise Refused("driver_unavailable", f"cannot arm: {self.driver_open_error}")
             self.driver.hold()
             self._transition(State.ARMED, "arm")
         elif op == "disarm":

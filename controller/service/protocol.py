@@ -81,6 +81,7 @@ class ErrorCode(enum.StrEnum):
     CAUSE_PRESENT = "cause_present"                  # reset while the trip's cause persists
     LOOP_UNRESPONSIVE = "loop_unresponsive"          # the loop did not apply the command in time
     LOOP_DEAD = "loop_dead"                          # the control loop thread has stopped
+    DRIVER_UNAVAILABLE = "driver_unavailable"        # arm while the driver cannot open (node missing)
     RECORDING_FAILED = "recording_failed"            # the run's recording could not be created
     # -- the service failed while executing an accepted command ----------------------------
     INTERNAL_ERROR = "internal_error"
