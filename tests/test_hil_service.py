@@ -240,3 +240,8 @@ def test_a_node_missing_at_start_up_is_named_and_the_service_stays_idle(bus_serv
     assert exc.value.code == "driver_unavailable" and "CAN node 1" in str(exc.value)
     assert c.check("status")["state"] == "IDLE"
     assert c.check("ping") is not None   # the service keeps answering
+    # On a rig the operator declares the specimen mass; it sets the limits and the recording's
+    # metadata and leaves the driver alone.
+    driver = core.driver
+    c.check("load", desired_acc_m_s2=pulse(500), name="pulse", mass_kg=7500.0)
+    assert c.check("status")["specimen_mass_kg"] == 7500.0 and core.driver is driver

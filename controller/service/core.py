@@ -352,14 +352,14 @@ class ServiceCore:
         scale = _number(args, "scale", 1.0, gt=0.0, le=10.0)
         mass = self._mass_kg
         if "mass_kg" in args:
-            if self.config.driver.backend != "sim":
-                raise CommandError("bad_args", "mass_kg applies to the sim driver only (the "
-                                               "real specimen is what it is)")
+            # With the sim driver the mass changes the simulated plant; on a rig (can, daq)
+            # the specimen is what it is, and mass_kg declares it for the feasibility check,
+            # the safety limits and the recording.
             mass = _number(args, "mass_kg", 0.0, ge=0.0, le=1.0e5)
         name, desired, provenance = self._motion(args, scale, mass)
         ctrl = self._new_controller(kind, desired)  # proves the pair loads before anything changes
         new_driver = None
-        if mass != self._mass_kg:
+        if mass != self._mass_kg and self.config.driver.backend == "sim":
             new_driver = self._driver_factory(self.config, self.plant_params, mass)
             self._check_clock(new_driver)
         limits = self._limits(mass, ctrl.command_limit_v)
