@@ -706,7 +706,8 @@ def _operate(args: argparse.Namespace, console: Console, run_dir: Path, record_a
     if state == "FAULT":
         raise DemoError(f"the service started in FAULT{op.fault_causes()} (log: {service.log_path})")
     op.check("arm")
-    loaded = op.check("load", record=record_arg, scale=float(args.scale), controller=args.controller)
+    loaded = op.check("load", record=record_arg, scale=float(args.scale), controller=args.controller,
+                      mass_kg=float(args.mass))
     console.step(4, total, "arm, load", f"{loaded.get('record')}: {loaded.get('duration_s', 0):.2f} s, "
                  f"peak {loaded.get('peak_acc_m_s2', 0):.2f} m/s^2, {loaded.get('controller')} "
                  f"-> {loaded.get('state')}", time.monotonic() - t0)
