@@ -128,27 +128,29 @@ def _ensure_out_dir(out: Path) -> None:
         raise UserError(f"{out}: cannot use as output folder ({exc.strerror or exc})") from None
 
 
-def _parse_list(text: str | None, default, cast=str, allowed=None, what="value"):
+def _parse_list(text: str | None, default, option: str, cast=str, allowed=None):
+    """A comma-separated option value as a tuple; errors name the option."""
     if text is None:
         return tuple(default)
     try:
         items = tuple(cast(x.strip()) for x in text.split(",") if x.strip())
     except ValueError:
-        raise ValueError(f"--{'masses' if what == 'mass' else what + 's'}: cannot read {text!r} as a comma-separated list") from None
+        raise ValueError(f"{option}: cannot read {text!r} as a comma-separated list") from None
     if allowed is not None:
         bad = [x for x in items if x not in allowed]
         if bad:
-            raise ValueError(f"unknown {what} {', '.join(map(str, bad))}; choose from {', '.join(map(str, allowed))}")
+            raise ValueError(f"{option}: unknown {', '.join(map(str, bad))}; "
+                             f"choose from {', '.join(map(str, allowed))}")
     return items
 
 
 def _campaign(args: argparse.Namespace) -> int:
-    records = _parse_list(args.records, _paper_motions(), allowed=_paper_motions(), what="record")
-    masses = _parse_list(args.masses, MASSES_KG, float, what="mass")
+    records = _parse_list(args.records, _paper_motions(), "--records", allowed=_paper_motions())
+    masses = _parse_list(args.masses, MASSES_KG, "--masses", float)
     if any(m < 0 for m in masses):
         raise ValueError("--masses: a specimen mass must be >= 0 kg")
     _ensure_out_dir(args.out)
-    kinds = _parse_list(args.controllers, _controllers(), allowed=_controllers(), what="controller")
+    kinds = _parse_list(args.controllers, _controllers(), "--controllers", allowed=_controllers())
     t0 = time.perf_counter()
     print(f"campaign: {len(records)} motions x {len(masses)} masses x {len(kinds)} controllers "
           f"= {len(records) * len(masses) * len(kinds)} runs on {args.jobs} workers", flush=True)
