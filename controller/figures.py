@@ -40,10 +40,13 @@ def time_history(traces: Mapping[str, Mapping[str, np.ndarray]], title: str, pat
     axes[0].set_ylabel("acceleration [g]")
     axes[0].legend(loc="upper right", fontsize=8, ncol=len(kinds) + 1)
     axes[0].set_title(title)
+    # One error scale for every controller, so the panels compare at a glance.
+    lim = max(np.max(np.abs(traces[k]["desired_m_s2"] - traces[k]["acc_m_s2"])) for k in kinds) / G
     for ax, k in zip(axes[1:], kinds):
         tr = traces[k]
         ax.plot(t, (tr["desired_m_s2"] - tr["acc_m_s2"]) / G, lw=0.6, color=COLORS.get(k))
         ax.set_ylabel(f"error [g]\n{k}")
+        ax.set_ylim(-1.05 * lim, 1.05 * lim)
     axes[-1].set_xlabel("time [s]")
     return _save(fig, path)
 
