@@ -40,33 +40,33 @@ def _load(module: str):
     return importlib.import_module(module)
 
 
+def _first_word(args: list[str]) -> str | None:
+    return next((a for a in args if not a.startswith("-")), None)
+
+
+def _add_table(sub, table: dict[str, tuple[str, str]], chosen: str | None) -> None:
+    """One subparser per table row; only the chosen row's module is imported and asked
+    for its options, so a broken optional backend cannot break the others."""
+    for name, (module, help_) in table.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        if name == chosen:
+            _load(module).add_arguments(p)
+            p.set_defaults(_module=module, _func="run")
+
+
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="shaketable",
         description="Two-loop (MRAC + TVC) shaking-table controller: simulation, service, HIL.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    # Only the chosen subcommand's module is imported, so a broken optional backend cannot
-    # break the others; --help lists them all from the table above.
-    chosen = next((a for a in argv if not a.startswith("-")), None)
-    for name, (module, help_) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_, description=help_)
-        if name == chosen:
-            _load(module).add_arguments(p)
-            p.set_defaults(_module=module, _func="run")
+    chosen = _first_word(argv)
+    _add_table(sub, COMMANDS, chosen)
     bench = sub.add_parser("bench", help="benchmarks (not tests): sim, loop, can",
                            description="Benchmarks; each writes a JSON file.")
     bsub = bench.add_subparsers(dest="bench", metavar="WHAT")
     bsub.required = True
-    chosen_bench = None
-    if chosen == "bench":
-        rest = argv[argv.index("bench") + 1:]
-        chosen_bench = next((a for a in rest if not a.startswith("-")), None)
-    for name, (module, help_) in BENCH.items():
-        p = bsub.add_parser(name, help=help_, description=help_)
-        if name == chosen_bench:
-            _load(module).add_arguments(p)
-            p.set_defaults(_module=module, _func="run")
+    _add_table(bsub, BENCH, _first_word(argv[argv.index("bench") + 1:]) if chosen == "bench" else None)
     return parser
 
 
