@@ -150,7 +150,10 @@ def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_r
             time.sleep(0.3)
             d2 = valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_DISP].raw
             assert abs(v1) < 2000                           # < 2 mm/s: at rest
-            assert abs(d2 - d1) < 2000                      # < 0.2 mm drift in 0.3 s
+            # At hold the centring spring still loads the closed valve, and leakage
+            # (C_tc + K_c) lets the table creep home at well under 1 mm/s from where it was
+            # when the controller died (0.66 mm/s from 66 mm): at rest, not frozen.
+            assert abs(d2 - d1) < 5000                      # < 0.5 mm in 0.3 s
             assert d1 > 10_000                              # it had moved > 1 mm under the controller
         finally:
             net.disconnect()
