@@ -49,7 +49,7 @@ import numpy as np
 from scipy.integrate import cumulative_trapezoid
 from scipy.signal import butter, resample_poly, sosfiltfilt
 
-from controller.motion.records import G_M_S2, GroundMotion, RecordError
+from controller.motion.records import G_M_S2, GroundMotion, RecordError, SampledAcceleration
 
 
 # -- the steps ---------------------------------------------------------------------------------
@@ -240,7 +240,7 @@ def come_to_rest(acc_m_s2: np.ndarray, dt_s: float) -> np.ndarray:
 # -- the pipeline ------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
-class PreparedMotion:
+class PreparedMotion(SampledAcceleration):
     """A motion ready to drive the table: at the control rate, scaled, tapered, band-limited.
 
     Attributes:
@@ -274,22 +274,6 @@ class PreparedMotion:
     @property
     def rate_hz(self) -> float:
         return 1.0 / self.dt_s
-
-    @property
-    def n_samples(self) -> int:
-        return int(self.acc_m_s2.size)
-
-    @property
-    def duration_s(self) -> float:
-        return (self.n_samples - 1) * self.dt_s
-
-    @property
-    def time_s(self) -> np.ndarray:
-        return np.arange(self.n_samples) * self.dt_s
-
-    @property
-    def peak_acc_m_s2(self) -> float:
-        return float(np.max(np.abs(self.acc_m_s2)))
 
     @property
     def peak_vel_m_s(self) -> float:

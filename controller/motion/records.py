@@ -78,8 +78,33 @@ def to_m_s2(values: np.ndarray, units: str) -> np.ndarray:
     return np.asarray(values, dtype=float) * unit_factor_m_s2(units)
 
 
+class SampledAcceleration:
+    """Time-base properties shared by every uniformly sampled acceleration history
+    (a mixin for dataclasses with ``acc_m_s2`` and ``dt_s``)."""
+
+    acc_m_s2: np.ndarray
+    dt_s: float
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.acc_m_s2.size)
+
+    @property
+    def duration_s(self) -> float:
+        """Time of the last sample, (n - 1) * dt [s]."""
+        return (self.n_samples - 1) * self.dt_s
+
+    @property
+    def time_s(self) -> np.ndarray:
+        return np.arange(self.n_samples) * self.dt_s
+
+    @property
+    def peak_acc_m_s2(self) -> float:
+        return float(np.max(np.abs(self.acc_m_s2)))
+
+
 @dataclass(frozen=True)
-class GroundMotion:
+class GroundMotion(SampledAcceleration):
     """An acceleration time history at a uniform sample interval.
 
     Attributes:
@@ -110,22 +135,9 @@ class GroundMotion:
         object.__setattr__(self, "dt_s", float(self.dt_s))
 
     @property
-    def n_samples(self) -> int:
-        return int(self.acc_m_s2.size)
-
-    @property
-    def duration_s(self) -> float:
-        """Time of the last sample, (n - 1) * dt [s]."""
-        return (self.n_samples - 1) * self.dt_s
-
-    @property
-    def time_s(self) -> np.ndarray:
-        return np.arange(self.n_samples) * self.dt_s
-
-    @property
     def pga_m_s2(self) -> float:
         """Peak ground acceleration max|a| [m/s^2]."""
-        return float(np.max(np.abs(self.acc_m_s2)))
+        return self.peak_acc_m_s2
 
     @property
     def pga_g(self) -> float:
