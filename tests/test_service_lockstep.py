@@ -25,8 +25,9 @@ def service(tmp_path):
     """make(seed) -> an OperatorClient talking to a lockstep ServiceCore behind the server."""
     opened = []
 
-    def make(seed: int, **safety) -> OperatorClient:
-        cfg = parse_config({"loop": {"clock": "lockstep"}, "driver": {"sim": {"seed": seed}},
+    def make(seed: int, rate_hz: int = 1000, **safety) -> OperatorClient:
+        cfg = parse_config({"loop": {"clock": "lockstep", "rate_hz": rate_hz},
+                            "driver": {"sim": {"seed": seed}},
                             "recording": {"dir": str(tmp_path / "runs")}, "safety": safety,
                             "operator": {"command_endpoint": ANY_PORT,
                                          "telemetry_endpoint": ANY_PORT}})
@@ -145,3 +146,19 @@ def test_report_of_a_lockstep_recording_gives_the_campaigns_metrics(service, tmp
         assert metrics[key] == pytest.approx(row[key], rel=1e-9, abs=1e-12), key
     assert (tmp_path / "report" / "report.md").exists()
     assert (tmp_path / "report" / "overview.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("rate_hz", [2000, 4000])
+def test_lockstep_at_higher_rates_equals_the_campaign_at_that_rate(service, rate_hz):
+    """2 and 4 kHz: the same controller objects, built for the shorter period, give the
+    campaign's trace at that rate (the plant integrates 8 substeps per period at any rate)."""
+    case = Case("nacc1", 600.0, "mrac+tvc", rate_hz=float(rate_hz), keep_traces=True)
+    ref = run_one(case)["traces"]
+    client = service(case.seed, rate_hz=rate_hz)
+    client.check("load", record="nacc1", mass_kg=600.0, controller="mrac+tvc")
+    client.check("arm")
+    last = wait_run_end(client, client.check("start")["run_id"], timeout_s=120)
+    rec = read_recording(last["recording"])
+    n = running_rows(rec, ref, last)
+    assert rec["attrs"]["rate_hz"] == rate_hz
+    np.testing.assert_allclose(rec["acc_m_s2"][:n], ref["acc_m_s2"][:n], rtol=0, atol=1e-9)
