@@ -162,3 +162,21 @@ def test_lockstep_at_higher_rates_equals_the_campaign_at_that_rate(service, rate
     n = running_rows(rec, ref, last)
     assert rec["attrs"]["rate_hz"] == rate_hz
     np.testing.assert_allclose(rec["acc_m_s2"][:n], ref["acc_m_s2"][:n], rtol=0, atol=1e-9)
+
+
+def test_a_text_record_loads_over_zeromq_with_units_and_dt(service, tmp_path):
+    """`load` takes units and dt_s for a plain text record, so an operator can run any
+    column file without converting it first; the run plays that record."""
+    t = np.arange(0.0, 4.0, 0.01)
+    acc_g = 0.05 * np.sin(2 * np.pi * 1.5 * t) * np.sin(np.pi * t / t[-1]) ** 2
+    path = tmp_path / "burst.txt"
+    np.savetxt(path, acc_g)
+    client = service(5)
+    with pytest.raises(Exception) as exc:
+        client.check("load", record=str(path))          # no units, no dt: refused, named
+    assert "burst.txt" in str(exc.value)
+    loaded = client.check("load", record=str(path), units="g", dt_s=0.01, controller="tvc-paper")
+    assert loaded["peak_acc_m_s2"] == pytest.approx(0.05 * 9.80665, rel=0.05)
+    client.check("arm")
+    last = wait_run_end(client, client.check("start")["run_id"])
+    assert last["end_reason"] == "completed"

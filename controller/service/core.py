@@ -60,7 +60,8 @@ COMMAND_ARGS: dict[str, frozenset[str]] = {
     "status": frozenset(),
     "arm": frozenset(),
     "disarm": frozenset(),
-    "load": frozenset({"record", "scale", "controller", "mass_kg", "desired_acc_m_s2", "name"}),
+    "load": frozenset({"record", "scale", "controller", "mass_kg", "desired_acc_m_s2", "name",
+                       "units", "dt_s", "column", "time_column"}),
     "start": frozenset(),
     "stop": frozenset(),
     "abort": frozenset(),
@@ -526,8 +527,9 @@ class ServiceCore:
             raise CommandError("bad_args", "ground-motion records are not available in this "
                                            "build (controller.motion.resolve/prepare)") from None
         records_dir = self.config.controller.records_dir or None
+        reader = {k: args[k] for k in ("units", "dt_s", "column", "time_column") if k in args}
         try:
-            gm = resolve(record, records_dir=records_dir)
+            gm = resolve(record, records_dir=records_dir, **reader)
             prepared = prepare(gm, self.config.loop.rate_hz, scale=scale)
         except (ValueError, OSError) as exc:  # RecordError is a ValueError
             raise CommandError("bad_args", f"record {record!r}: {exc}") from None

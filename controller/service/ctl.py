@@ -71,6 +71,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--scale", type=float, default=None, help="amplitude scale [1]")
     p.add_argument("--controller", default=None, help="tvc-paper, tvc-tuned, mrac or mrac+tvc")
     p.add_argument("--mass", type=float, default=None, metavar="KG", dest="mass_kg", help="specimen mass [kg]")
+    p.add_argument("--units", default=None, help="units of a text record the manifest does not name: g, m/s2, gal")
+    p.add_argument("--dt", type=float, default=None, metavar="S", dest="dt_s",
+                   help="sample interval of a text record without a time column [s]")
+    p.add_argument("--column", type=int, default=None, help="acceleration column of a text record (0-based)")
+    p.add_argument("--time-column", type=int, default=None, help="time column of a text record (0-based)")
     p = sub.add_parser("get-params", parents=[common], help="show controller and loop parameters")
     p.add_argument("names", nargs="*", help="show only these: section.key or a whole section (default: all)")
     p.add_argument("--full", action="store_true", help="also show the derived safety limits")
@@ -153,7 +158,8 @@ def _request_of(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     if args.action == "status":
         return "status", {}
     if args.action == "load":
-        a = {"record": args.record, "scale": args.scale, "controller": args.controller, "mass_kg": args.mass_kg}
+        a = {"record": args.record, "scale": args.scale, "controller": args.controller, "mass_kg": args.mass_kg,
+             "units": args.units, "dt_s": args.dt_s, "column": args.column, "time_column": args.time_column}
         return "load", {k: v for k, v in a.items() if v is not None}
     if args.action == "get-params":
         return "get_params", {}
