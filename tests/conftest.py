@@ -25,3 +25,44 @@ def require_shared_dir() -> Path:
 @pytest.fixture
 def shared_dir() -> Path:
     return require_shared_dir()
+
+
+@pytest.fixture
+def operator_service(tmp_path):
+    """make(sections, timeout_s=10) -> (client, core): a ServiceCore behind a real
+    OperatorServer on 127.0.0.1 (OS-chosen ports), the wiring of `shaketable serve`.
+
+    ``sections`` is the service configuration (recording and operator sections are filled
+    in); every service made is closed, and its logs captured, when the test ends.
+    """
+    import dataclasses
+
+    import structlog
+
+    from controller.service.client import OperatorClient
+    from controller.service.config import parse_config
+    from controller.service.core import ServiceCore
+    from controller.service.server import OperatorServer
+
+    any_port = "tcp://127.0.0.1:*"
+    opened = []
+
+    def make(sections: dict, timeout_s: float = 10.0):
+        cfg = parse_config({"recording": {"dir": str(tmp_path / f"runs{len(opened)}")},
+                            "operator": {"command_endpoint": any_port, "telemetry_endpoint": any_port},
+                            **sections})
+        core = ServiceCore(cfg)
+        server = OperatorServer(core, dataclasses.replace(cfg.operator))
+        core.on_event, core.on_telemetry = server.on_event, server.on_telemetry
+        core.start()
+        server.start()
+        client = OperatorClient(server.command_endpoint, timeout_s=timeout_s, retries=1)
+        opened.append((client, server, core))
+        return client, core
+
+    with structlog.testing.capture_logs():
+        yield make
+    for client, server, core in opened:
+        client.close()
+        server.stop()
+        core.close()

@@ -13,7 +13,6 @@ simulator in its own process on the loopback CAN transport.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import socket
 import subprocess
@@ -24,20 +23,15 @@ import time
 import canopen
 import numpy as np
 import pytest
-import structlog
 
 from controller.metrics import nrms_time_pct
 from controller.service.client import OperatorClient
-from controller.service.config import parse_config
-from controller.service.core import ServiceCore
 from controller.service.recorder import read_recording
-from controller.service.server import OperatorServer
 from drivers.can_transport import RemoteBusServerProcess, open_bus
 from drivers.canopen import protocol as P
 from plant_sim.hil import HilProcess
 
 pytestmark = pytest.mark.timeout(240)
-ANY_PORT = "tcp://127.0.0.1:*"
 
 
 def pulse(n: int, rate_hz: float = 1000.0, peak_m_s2: float = 0.5) -> list[float]:
@@ -57,30 +51,14 @@ def bus_server():
 
 
 @pytest.fixture
-def service(tmp_path):
-    """make(driver_section) -> (client, core): a lockstep service behind the operator server."""
-    opened = []
+def service(operator_service):
+    """make(driver_section, **sections) -> (client, core): a lockstep service behind the operator server."""
 
     def make(driver: dict, **sections):
-        cfg = parse_config({"loop": {"clock": "lockstep"}, "driver": driver,
-                            "recording": {"dir": str(tmp_path / f"runs{len(opened)}")},
-                            "operator": {"command_endpoint": ANY_PORT, "telemetry_endpoint": ANY_PORT},
-                            **sections})
-        core = ServiceCore(cfg)
-        server = OperatorServer(core, dataclasses.replace(cfg.operator))
-        core.on_event, core.on_telemetry = server.on_event, server.on_telemetry
-        core.start()
-        server.start()
-        client = OperatorClient(server.command_endpoint, timeout_s=20.0, retries=1)
-        opened.append((client, server, core))
-        return client, core
+        return operator_service({"loop": {"clock": "lockstep"}, "driver": driver, **sections},
+                                timeout_s=20.0)
 
-    with structlog.testing.capture_logs():
-        yield make
-    for client, server, core in opened:
-        client.close()
-        server.stop()
-        core.close()
+    return make
 
 
 def wait_run_end(client: OperatorClient, run_id: str, timeout_s: float = 120.0) -> dict:

@@ -8,44 +8,23 @@ import time
 
 import numpy as np
 import pytest
-import structlog
 
 from controller.campaign import Case, run_one
 from controller.service.client import OperatorClient
-from controller.service.config import parse_config
-from controller.service.core import ServiceCore
 from controller.service.recorder import read_recording
-from controller.service.server import OperatorServer
 
-ANY_PORT = "tcp://127.0.0.1:*"
 
 
 @pytest.fixture
-def service(tmp_path):
-    """make(seed) -> an OperatorClient talking to a lockstep ServiceCore behind the server."""
-    opened = []
+def service(operator_service):
+    """make(seed, rate_hz, **safety) -> an OperatorClient talking to a lockstep service."""
 
     def make(seed: int, rate_hz: int = 1000, **safety) -> OperatorClient:
-        cfg = parse_config({"loop": {"clock": "lockstep", "rate_hz": rate_hz},
-                            "driver": {"sim": {"seed": seed}},
-                            "recording": {"dir": str(tmp_path / "runs")}, "safety": safety,
-                            "operator": {"command_endpoint": ANY_PORT,
-                                         "telemetry_endpoint": ANY_PORT}})
-        core = ServiceCore(cfg)
-        server = OperatorServer(core, cfg.operator)
-        core.on_event, core.on_telemetry = server.on_event, server.on_telemetry
-        core.start()
-        server.start()
-        client = OperatorClient(server.command_endpoint, timeout_s=10.0, retries=1)
-        opened.append((client, server, core))
+        client, _ = operator_service({"loop": {"clock": "lockstep", "rate_hz": rate_hz},
+                                      "driver": {"sim": {"seed": seed}}, "safety": safety})
         return client
 
-    with structlog.testing.capture_logs():
-        yield make
-    for client, server, core in opened:
-        client.close()
-        server.stop()
-        core.close()
+    return make
 
 
 def wait_run_end(client: OperatorClient, run_id: str, timeout_s: float = 60.0) -> dict:
