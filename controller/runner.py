@@ -53,7 +53,7 @@ def run_case(controller: Controller, driver: Driver, n_samples: int | None = Non
     desired = controller._desired
     read, step, write = driver.read, controller.step, driver.write
     for k in range(n):
-        s = driver.read()
+        s = read()
         cmd = step(s.disp_m, s.acc_m_s2, s.dp_pa)
         write(cmd)
         t[k] = s.t_s

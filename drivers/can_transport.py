@@ -28,7 +28,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from urllib.parse import urlparse
 
 from drivers.base import DriverOpenError

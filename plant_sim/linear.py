@@ -13,7 +13,8 @@ from plant_sim.params import PlantParams
 
 
 def specimen_stiffness_damping(mass_kg: float, freq_hz: float, damping_ratio: float) -> tuple[float, float]:
-    """k_s [N/m] and c_s [N s/m] of an SDOF specimen with the given mass, frequency and damping."""
+    """k_s [N/m] and c_s [N s/m] of an SDOF specimen with the given mass, frequency and damping
+    (both zero for a massless specimen, i.e. the bare table)."""
     w = 2.0 * np.pi * freq_hz
     return mass_kg * w * w, 2.0 * damping_ratio * mass_kg * w
 
@@ -64,8 +65,7 @@ def linearised_plant(params: PlantParams, specimen_mass_kg: float) -> tuple[np.n
     dp_L/dt = 4 beta / V_a (Q_L - A_p v_t - C_tc p_L).
     """
     h, v, t, s = params.hydraulics, params.valve, params.table, params.specimen
-    k_s, c_s = specimen_stiffness_damping(specimen_mass_kg, s.natural_freq_hz, s.damping_ratio) \
-        if specimen_mass_kg > 0 else (0.0, 0.0)
+    k_s, c_s = specimen_stiffness_damping(specimen_mass_kg, s.natural_freq_hz, s.damping_ratio)
     Am, Bm = table_state_space(t.mass_kg, specimen_mass_kg, t.centring_stiffness_n_m, k_s, c_s)
     c_p = 4.0 * h.bulk_modulus_pa / h.chamber_volume_m3
     A = np.zeros((7, 7))

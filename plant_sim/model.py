@@ -162,8 +162,7 @@ def pack_params(params: PlantParams, specimen_mass_kg: float) -> np.ndarray:
     h, v, t, s = params.hydraulics, params.valve, params.table, params.specimen
     if specimen_mass_kg < 0 or not math.isfinite(specimen_mass_kg):
         raise ValueError(f"specimen mass must be >= 0 kg, got {specimen_mass_kg}")
-    k_s, c_s = (specimen_stiffness_damping(specimen_mass_kg, s.natural_freq_hz, s.damping_ratio)
-                if specimen_mass_kg > 0 else (0.0, 0.0))
+    k_s, c_s = specimen_stiffness_damping(specimen_mass_kg, s.natural_freq_hz, s.damping_ratio)
     p = np.zeros(_N_PARAM)
     p[_WQ] = v.natural_freq_rad_s
     p[_ZQ] = v.damping_ratio
@@ -191,11 +190,9 @@ def derivative(x: np.ndarray, u_v: float, packed: np.ndarray) -> np.ndarray:
 
 
 class SensorChain:
-    """Transducer noise, +/-10 V converter saturation and ADC quantisation for one channel.
-
-    ``convert(value_si, noise)`` returns what the controller reads, in SI units: the
-    transducer maps its range onto the converter full scale, white noise of the given RMS
-    is added, the voltage clips at +/- full scale and is rounded to the ADC step.
+    """Scaling of one sensor channel: transducer range onto the +/-10 V converter, ADC step
+    and code range.  The conversion itself (noise, saturation, rounding) is the compiled
+    :func:`_sense`, which reads these numbers through ``TablePlant._chain``.
     """
 
     __slots__ = ("range_si", "v_per_si", "lsb_v", "full_scale_v", "code_max", "code_min")
@@ -207,14 +204,6 @@ class SensorChain:
         self.lsb_v = 2.0 * full_scale_v / (1 << adc_bits)
         self.code_max = (1 << (adc_bits - 1)) - 1
         self.code_min = -(1 << (adc_bits - 1))
-
-    def code(self, value_si: float) -> int:
-        volts = value_si * self.v_per_si
-        code = round(volts / self.lsb_v)
-        return self.code_max if code > self.code_max else self.code_min if code < self.code_min else code
-
-    def to_si(self, code: int) -> float:
-        return code * self.lsb_v / self.v_per_si
 
     @property
     def lsb_si(self) -> float:
