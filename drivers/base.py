@@ -105,6 +105,9 @@ class Driver(abc.ABC):
         self.command_limit_v = float(command_limit_v)
         self.is_open = False
         self.mode = ValveMode.DISABLED
+        #: The hydraulic supply as this driver last commanded it: "on", or "off" after
+        #: :meth:`set_hydraulics` (False) succeeded, until it is switched on again.
+        self.hydraulics = "on"
 
     # -- public API ----------------------------------------------------------------------
     def open(self) -> None:
@@ -155,9 +158,20 @@ class Driver(abc.ABC):
         self._set_mode(ValveMode.DISABLED)
         self.mode = ValveMode.DISABLED
 
+    def set_hydraulics(self, on: bool) -> None:
+        """Hydraulic power output: ``False`` is the interlock's hydraulics-off (pump unload /
+        supply dump valve); ``True`` re-enables the supply after an operator reset.  The valve
+        state is the caller's choice (HOLD or DISABLED) and is not changed here.  The last line
+        of defence, so a backend without such an output raises DriverIOError instead of
+        pretending.  May run in the real-time path (must not block)."""
+        self._require_open()
+        self._set_hydraulics(bool(on))
+        self.hydraulics = "on" if on else "off"
+
     def health(self) -> dict:
         """Counters and flags for telemetry: frames, errors, node states.  Real-time path."""
-        return {"open": self.is_open, "mode": self.mode.value, **self._health()}
+        return {"open": self.is_open, "mode": self.mode.value, "hydraulics": self.hydraulics,
+                **self._health()}
 
     def __enter__(self) -> "Driver":
         self.open()
@@ -181,6 +195,11 @@ class Driver(abc.ABC):
 
     @abc.abstractmethod
     def _set_mode(self, mode: ValveMode) -> None: ...
+
+    def _set_hydraulics(self, on: bool) -> None:
+        # Without an output there is nothing to switch on; switching off must not pretend.
+        if not on:
+            raise DriverIOError(f"{type(self).__name__} has no hydraulics-off output")
 
     def _health(self) -> dict:
         return {}
