@@ -22,7 +22,7 @@ from pathlib import Path
 from controller.base import Controller, ControllerError
 from controller.controllers import TwoLoopController
 from controller.params import ControllerParams, TVCGains, load_controller_params
-from plant_sim.params import PlantParams, load_plant_params
+from drivers.rig import Rig, default_rig
 
 CONTROLLER_KINDS = ("tvc-paper", "tvc-tuned", "mrac", "mrac+tvc")
 
@@ -37,17 +37,19 @@ def build_controller(kind: str, dt_s: float = 1e-3, *,
                      params: ControllerParams | None = None,
                      fixed_path: str | Path | None = None,
                      tuned_path: str | Path | None = None,
-                     plant_params: PlantParams | None = None) -> Controller:
+                     rig: Rig | None = None) -> Controller:
     """Build controller ``kind`` (one of CONTROLLER_KINDS) for sample period ``dt_s`` [s].
 
-    ``params`` (or the two file paths) default to the committed parameter files;
-    ``plant_params`` (default: plant_sim/params.toml) supplies the table data that the MRAC
-    reference model needs.  The controller is ready to ``load`` a motion and ``step``.
+    ``params`` (or the two file paths) default to the committed parameter files; ``rig``
+    (default: drivers/rig.toml, :mod:`drivers.rig`) is the design's nominal table: its table
+    mass and reference specimen make the MRAC reference model (Eq. 11).  The simulated
+    plant's own parameters never enter the design.  The controller is ready to ``load`` a
+    motion and ``step``.
     """
     if kind not in CONTROLLER_KINDS:
         raise ControllerError(f"unknown controller {kind!r}; choose one of {', '.join(CONTROLLER_KINDS)}")
     p = params or load_controller_params(fixed_path, tuned_path)
-    plant = plant_params or load_plant_params()
+    plant = rig or default_rig()  # reference_model reads table.mass_kg and specimen.*
     if kind == "tvc-paper":
         return TwoLoopController(kind, dt_s, p, plant, p.tvc_paper, None)
     if kind == "tvc-tuned":

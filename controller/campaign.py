@@ -111,14 +111,14 @@ def record_scales(records: Iterable[str], rate_hz: float, records_dir: str | Non
     """Scale per record: 1.0 where feasible, else SCALE_MARGIN x the largest feasible scale."""
     from controller.motion import check_feasibility, prepare, resolve
     from controller.motion.feasibility import InfeasibleRecord
-    from plant_sim.params import load_plant_params
+    from drivers.rig import default_rig
 
-    plant = load_plant_params()
+    rig = default_rig()
     scales = {}
     for rec in records:
         prepared = prepare(resolve(rec, records_dir), rate_hz)
         try:
-            check_feasibility(prepared, plant, heaviest_kg)
+            check_feasibility(prepared, rig, heaviest_kg)
             scales[rec] = 1.0
         except InfeasibleRecord as exc:
             scales[rec] = round(SCALE_MARGIN * exc.max_scale, 3)

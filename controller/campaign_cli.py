@@ -57,8 +57,8 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
 def _simulate(args: argparse.Namespace) -> int:
     from controller.api import CONTROLLER_KINDS
     from controller.motion import check_feasibility, prepare, resolve
-    from plant_sim.params import load_plant_params
     from controller.base import ControllerError
+    from drivers.rig import default_rig
 
     if args.controller not in CONTROLLER_KINDS:
         raise ControllerError(f"unknown controller {args.controller!r}; choose one of {', '.join(CONTROLLER_KINDS)}")
@@ -73,7 +73,7 @@ def _simulate(args: argparse.Namespace) -> int:
     motion = prepare(resolve(args.record, args.records_dir, dt_s=args.dt_s, units=args.units,
                              column=args.column, time_column=args.time_column),
                      args.rate_hz, scale=args.scale)
-    check_feasibility(motion, load_plant_params(), args.mass)
+    check_feasibility(motion, default_rig(), args.mass)
     case = Case(args.record, args.mass, args.controller, args.scale, args.rate_hz, args.records_dir,
                 keep_traces=True, noise_seed=args.seed)
     row = run_one(case, motion)

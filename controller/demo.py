@@ -326,6 +326,8 @@ mode = "{mode}"
 
 
 def service_toml(url: str, args: argparse.Namespace, recordings: Path) -> str:
+    from drivers import rig as rig_module
+
     # Lockstep: each driver read sends one SYNC and the simulator advances one period.
     # Real time: the simulator keeps its own clock and the loop runs on the OS timer.
     clock = "timer" if args.realtime else "lockstep"
@@ -343,6 +345,9 @@ interface = "{_interface(args)}"
 channel = {_toml_str(url)}
 bitrate = 1000000
 lockstep = {"false" if args.realtime else "true"}
+
+[rig]
+path = {_toml_str(str(rig_module.DEFAULT_RIG_PATH))}
 
 [controller]
 kind = "{args.controller}"
@@ -375,7 +380,7 @@ def prepare_record(args: argparse.Namespace, run_dir: Path | None) -> str:
     loaded; the service then prepares and checks it exactly as any record.
     """
     from controller import motion
-    from plant_sim.params import load_plant_params
+    from drivers.rig import default_rig
 
     spec = str(args.record)
     is_file = Path(spec).suffix != "" or Path(spec).exists()
@@ -391,7 +396,7 @@ def prepare_record(args: argparse.Namespace, run_dir: Path | None) -> str:
             raise motion.RecordError(f"{exc} (options --dt S and --units U)") from None
         raise
     prepared = motion.prepare(gm, float(args.rate_hz), scale=args.scale)
-    motion.check_feasibility(prepared, load_plant_params(), args.mass)
+    motion.check_feasibility(prepared, default_rig(), args.mass)
     if not is_file:
         return spec
     if (args.units or args.dt) and run_dir is not None:

@@ -134,7 +134,7 @@ if [ "$DRY_RUN" = 0 ] && [[ "$IFACE" != vcan* ]] && ! ip link show dev "$IFACE" 
     die "no CAN interface $IFACE (is the adapter plugged in and its driver loaded? ip -details link); nothing was changed"
 fi
 for f in sysusers.d/shaketable.conf limits.d/99-shaketable.conf config/hil-vcan0.toml \
-         config/rig-can0.toml plant-sim/hil-vcan0.toml systemd/shaketable-controller.service \
+         config/rig-can0.toml config/rig.toml plant-sim/hil-vcan0.toml systemd/shaketable-controller.service \
          systemd/shaketable-plant-sim.service systemd/shaketable-can@.service; do
     [ -r "$SCRIPT_DIR/$f" ] || die "missing $SCRIPT_DIR/$f: run this script from the repository's deploy/ folder"
 done
@@ -176,6 +176,9 @@ if [ "$MODE" = hil ]; then
 else
     install_file "$SCRIPT_DIR/config/rig-can0.toml" "$ETC/controller.toml" 0644 keep
 fi
+# The rig description the controller config names ([rig] path = "rig.toml", beside it): the
+# nominal 6 t table; on a real rig, fill it in from the table's data and calibration sheets.
+install_file "$SCRIPT_DIR/config/rig.toml" "$ETC/rig.toml" 0644 keep
 if [ "$IFACE" != vcan0 ] && [ "$IFACE" != can0 ]; then
     echo "   note: set channel = \"$IFACE\" in $ETC/controller.toml$([ "$MODE" = hil ] && echo " and $ETC/plant-sim.toml")"
 fi

@@ -98,10 +98,13 @@ class Driver(abc.ABC):
     paces_loop: bool = False
     lockstep: bool = False
 
-    def __init__(self, rate_hz: float = 1000.0, command_limit_v: float = 10.0):
+    def __init__(self, rate_hz: float = 1000.0, command_limit_v: float | None = None):
         if not rate_hz > 0:
             raise DriverOpenError(f"rate must be > 0 Hz, got {rate_hz}")
         self.rate_hz = float(rate_hz)
+        if command_limit_v is None:  # the shipped rig's (drivers/rig.toml valve.command_limit_v)
+            from drivers.rig import default_rig
+            command_limit_v = default_rig().valve.command_limit_v
         self.command_limit_v = float(command_limit_v)
         self.is_open = False
         self.mode = ValveMode.DISABLED

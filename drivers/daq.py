@@ -1,9 +1,16 @@
 """Analog rig over an NI-DAQmx card (``nidaqmx``), hardware-timed single-point.
 
-* AO ``valve_channel``: the servo-valve amplifier's command, +/-10 V;
+* AO ``valve_channel``: the servo-valve amplifier's command, +/- the rig's
+  ``valve.full_scale_v``;
 * AI ``disp_channel``, ``acc_channel``, ``dp_channel``: LVDT, accelerometer and Delta-P
-  conditioners, each scaled linearly ``value_si = (volts - offset_v) * per_v``;
-* optional DO ``enable_line``: the valve amplifier's enable input (high in HOLD and ACTIVE).
+  conditioners, each scaled linearly ``value_si = (volts - offset_v) * per_v`` with the
+  sensitivity (range over full scale) and zero offset of the rig description
+  (:mod:`drivers.rig`, ``[sensors]``);
+* optional DO ``enable_line``: the valve amplifier's enable input (high in HOLD and ACTIVE);
+* optional DO ``hydraulics_line``: the hydraulic supply's permission, wired to the power
+  unit's unloading or dump valve (high = supply on; low, or a dead PC, = supply dumped).
+  ``set_hydraulics(False)`` drives it low.  It is raised at ``open`` and dropped at ``close``:
+  the supply is on only while the service supervises the table.
 
 The AI task runs a hardware-timed single-point sample clock at ``rate_hz``; the AO task is
 clocked by ``/<device>/ai/SampleClock``, so a command written after sample k is output on
@@ -13,7 +20,9 @@ blocks until the next sample clock, so the card can pace the loop (``paces_loop 
 ``nidaqmx`` is imported lazily in ``open``: importing this module never needs NI's runtime,
 and a missing library or runtime is a :class:`DriverOpenError` that says so.  **The hardware
 path is untested** (no card or NI runtime in CI); the scaling and channel mapping below are
-pure functions with tests (tests/test_daq_scaling.py).
+pure functions with tests, and the driver's calls into nidaqmx (channels, scaling, the
+enable and hydraulics lines) are tested against a stand-in for NI's library at that
+boundary (tests/test_daq_scaling.py).
 """
 
 from __future__ import annotations
@@ -22,6 +31,10 @@ import math
 from dataclasses import dataclass
 
 from drivers.base import Driver, DriverIOError, DriverOpenError, DriverTimeout, Sample, Valid, ValveMode
+from drivers.rig import Rig, default_rig
+
+#: The analog input range of NI's multifunction cards tops out at +/-10 V.
+CARD_MAX_INPUT_V = 10.0
 
 TERMINAL_CONFIGS = ("differential", "rse", "nrse", "pseudo_differential", "default")
 #: nidaqmx TerminalConfiguration member names, newest first (the enum was renamed in 0.6).
@@ -62,6 +75,8 @@ class ChannelMap:
     dp_scale: LinearScale
     valve_scale: LinearScale            # command [V] -> AO volts: volts = cmd / per_v + offset_v
     enable_line: str = ""
+    hydraulics_line: str = ""
+    output_limit_v: float = 10.0        # the AO range: the amplifier input's full scale
 
     @property
     def ai_channels(self) -> tuple[str, str, str]:
@@ -72,21 +87,24 @@ class ChannelMap:
         """(disp m, acc m/s^2, dp Pa) from the AI volts in :attr:`ai_channels` order."""
         return (self.disp_scale.to_si(volts[0]), self.acc_scale.to_si(volts[1]), self.dp_scale.to_si(volts[2]))
 
-    def command_to_volts(self, valve_cmd_v: float, limit_v: float = 10.0) -> float:
+    def command_to_volts(self, valve_cmd_v: float) -> float:
         """AO volts for a valve command, clamped to the output range."""
         v = self.valve_scale.to_volts(valve_cmd_v)
-        return limit_v if v > limit_v else -limit_v if v < -limit_v else v
+        lim = self.output_limit_v
+        return lim if v > lim else -lim if v < -lim else v
 
 
 def build_channel_map(device: str, valve_channel: str, disp_channel: str, acc_channel: str,
                       dp_channel: str, disp_m_per_v: float, acc_m_s2_per_v: float, dp_pa_per_v: float,
                       disp_offset_v: float = 0.0, acc_offset_v: float = 0.0, dp_offset_v: float = 0.0,
                       valve_v_per_v: float = 1.0, valve_offset_v: float = 0.0,
-                      enable_line: str = "") -> ChannelMap:
+                      enable_line: str = "", hydraulics_line: str = "",
+                      output_limit_v: float = 10.0) -> ChannelMap:
     """Validate the config's channel names and scales into a :class:`ChannelMap`.
 
     Every channel must be on ``device`` (``Dev1/ai0``), the three inputs must differ, the
-    valve must be an AO channel and the inputs AI channels.
+    valve must be an AO channel and the inputs AI channels; the two digital lines must be
+    port lines and must differ.
     """
     def check(name: str, value: str, kind: str) -> str:
         dev, _, chan = value.partition("/")
@@ -102,10 +120,15 @@ def build_channel_map(device: str, valve_channel: str, disp_channel: str, acc_ch
         raise DriverOpenError(f"daq inputs must be three different channels, got {ins}")
     if enable_line:
         check("enable_line", enable_line, "port")
+    if hydraulics_line:
+        check("hydraulics_line", hydraulics_line, "port")
+        if hydraulics_line == enable_line:
+            raise DriverOpenError(f"daq hydraulics_line and enable_line must be different lines, "
+                                  f"both are {hydraulics_line!r}")
     return ChannelMap(check("valve_channel", valve_channel, "ao"), *ins,
                       LinearScale(disp_m_per_v, disp_offset_v), LinearScale(acc_m_s2_per_v, acc_offset_v),
                       LinearScale(dp_pa_per_v, dp_offset_v), LinearScale(valve_v_per_v, valve_offset_v),
-                      enable_line)
+                      enable_line, hydraulics_line, float(output_limit_v))
 
 
 def _import_nidaqmx():
@@ -121,33 +144,36 @@ def _import_nidaqmx():
 
 
 class DaqDriver(Driver):
-    """NI-DAQmx analog rig; see the module docstring.  Keyword arguments = ``[driver.daq]``."""
+    """NI-DAQmx analog rig; see the module docstring.  Keyword arguments = ``[driver.daq]``;
+    ``rig`` (default drivers/rig.toml) gives the sensor scaling, the command limit and the
+    valve amplifier's input range."""
 
     paces_loop = True
     lockstep = False
 
     def __init__(self, rate_hz: float = 1000.0, device: str = "Dev1", valve_channel: str = "Dev1/ao0",
                  disp_channel: str = "Dev1/ai0", acc_channel: str = "Dev1/ai1", dp_channel: str = "Dev1/ai2",
-                 terminal_config: str = "differential", input_range_v: float = 10.0,
-                 disp_m_per_v: float = 0.025, disp_offset_v: float = 0.0,
-                 acc_m_s2_per_v: float = 3.92266, acc_offset_v: float = 0.0,
-                 dp_pa_per_v: float = 2.1e6, dp_offset_v: float = 0.0,
-                 valve_v_per_v: float = 1.0, valve_offset_v: float = 0.0,
-                 enable_line: str = "", hold_setpoint_v: float = 0.0, command_limit_v: float = 10.0):
-        super().__init__(rate_hz, command_limit_v)
+                 terminal_config: str = "differential", valve_v_per_v: float = 1.0,
+                 valve_offset_v: float = 0.0, enable_line: str = "", hydraulics_line: str = "",
+                 hold_setpoint_v: float = 0.0, rig: Rig | None = None):
+        self.rig = rig = rig or default_rig()
+        super().__init__(rate_hz, rig.valve.command_limit_v)
         if terminal_config not in TERMINAL_CONFIGS:
             raise DriverOpenError(f"daq terminal_config must be one of {TERMINAL_CONFIGS}, got {terminal_config!r}")
-        if not 0 < input_range_v <= 10.0:
-            raise DriverOpenError(f"daq input_range_v must be in (0, 10] V, got {input_range_v}")
+        sn = rig.sensors
+        if not 0 < sn.full_scale_v <= CARD_MAX_INPUT_V:
+            raise DriverOpenError(f"daq: the rig's sensors.full_scale_v ({sn.full_scale_v:g} V) is beyond "
+                                  f"the card's +/-{CARD_MAX_INPUT_V:g} V input range")
         self.device = device
         self.terminal_config = terminal_config
-        self.input_range_v = float(input_range_v)
+        self.input_range_v = sn.full_scale_v
         self.hold_setpoint_v = float(hold_setpoint_v)
         self.channels = build_channel_map(device, valve_channel, disp_channel, acc_channel, dp_channel,
-                                          disp_m_per_v, acc_m_s2_per_v, dp_pa_per_v, disp_offset_v,
-                                          acc_offset_v, dp_offset_v, valve_v_per_v, valve_offset_v,
-                                          enable_line)
-        self._ai = self._ao = self._do = None
+                                          sn.lvdt_m_per_v, sn.accel_m_s2_per_v, sn.dp_pa_per_v,
+                                          sn.lvdt_offset_v, sn.accel_offset_v, sn.dp_offset_v,
+                                          valve_v_per_v, valve_offset_v, enable_line, hydraulics_line,
+                                          rig.valve.full_scale_v)
+        self._ai = self._ao = self._do = self._hyd = None
         self._seq = 0
         self._late = 0
         self._buf = None
@@ -166,7 +192,8 @@ class DaqDriver(Driver):
                                                    max_val=self.input_range_v)
             ai.timing.cfg_samp_clk_timing(self.rate_hz, sample_mode=c.AcquisitionType.HW_TIMED_SINGLE_POINT)
             ao = nidaqmx.Task("shaketable-ao")
-            ao.ao_channels.add_ao_voltage_chan(self.channels.valve, min_val=-10.0, max_val=10.0)
+            lim = self.channels.output_limit_v
+            ao.ao_channels.add_ao_voltage_chan(self.channels.valve, min_val=-lim, max_val=lim)
             ao.timing.cfg_samp_clk_timing(self.rate_hz, source=f"/{self.device}/ai/SampleClock",
                                           sample_mode=c.AcquisitionType.HW_TIMED_SINGLE_POINT)
             self._ai, self._ao = ai, ao
@@ -174,6 +201,10 @@ class DaqDriver(Driver):
                 self._do = nidaqmx.Task("shaketable-enable")
                 self._do.do_channels.add_do_chan(self.channels.enable_line)
                 self._do.write(False)
+            if self.channels.hydraulics_line:
+                self._hyd = nidaqmx.Task("shaketable-hydraulics")
+                self._hyd.do_channels.add_do_chan(self.channels.hydraulics_line)
+                self._hyd.write(self.hydraulics == "on")
             self._reader = nidaqmx.stream_readers.AnalogMultiChannelReader(ai.in_stream)
             self._writer = nidaqmx.stream_writers.AnalogSingleChannelWriter(ao.out_stream)
             self._buf = np.zeros(3)
@@ -188,14 +219,14 @@ class DaqDriver(Driver):
         self._seq = 0
 
     def _close(self) -> None:
-        for name in ("_do", "_ao", "_ai"):
+        for name in ("_hyd", "_do", "_ao", "_ai"):
             task = getattr(self, name)
             if task is None:
                 continue
             try:
                 if name == "_ao":
                     self._writer.write_one_sample(self.channels.command_to_volts(self.hold_setpoint_v))
-                if name == "_do":
+                if name in ("_do", "_hyd"):
                     task.write(False)
                 task.close()
             except Exception:
@@ -230,6 +261,15 @@ class DaqDriver(Driver):
             self._writer.write_one_sample(self.channels.command_to_volts(self.hold_setpoint_v))
         if self._do is not None:
             self._do.write(mode is not ValveMode.DISABLED)
+
+    def _set_hydraulics(self, on: bool) -> None:
+        if self._hyd is None:
+            super()._set_hydraulics(on)  # no line configured: switching off refuses
+            return
+        try:
+            self._hyd.write(on)
+        except Exception as exc:
+            raise DriverIOError(f"NI-DAQmx hydraulics line {self.channels.hydraulics_line}: {exc}") from exc
 
     def _health(self) -> dict:
         return {"backend": "daq", "device": self.device, "late_clocks": self._late, "samples": self._seq}

@@ -8,12 +8,19 @@ simulator give the controller the same numbers.
 
 The valve obeys its mode: only ACTIVE passes the written command to the spool; HOLD and
 DISABLED command the hold setpoint (0 V, spool centred).
+
+The command crosses the wire as a valve would see it: encoded with the rig description's
+volts per percent (``rig``, default drivers/rig.toml), decoded with the simulated valve's own
+(``params.valve.spool_limit_v`` is its 100 %), so a rig description that differs from the
+simulated plant is honoured as a real mismatch would be.  Hydraulics off unloads the
+plant's supply (:meth:`plant_sim.model.TablePlant.set_hydraulics`).
 """
 
 from __future__ import annotations
 
 from drivers import wire
 from drivers.base import Driver, Sample, Valid, ValveMode
+from drivers.rig import Rig, default_rig
 from plant_sim.model import TablePlant
 from plant_sim.params import PlantParams, load_plant_params
 
@@ -25,9 +32,12 @@ class InProcessDriver(Driver):
     lockstep = True
 
     def __init__(self, rate_hz: float = 1000.0, specimen_mass_kg: float = 0.0, seed: int = 0,
-                 params: PlantParams | None = None, hold_setpoint_v: float = 0.0):
-        super().__init__(rate_hz)
+                 params: PlantParams | None = None, hold_setpoint_v: float = 0.0,
+                 rig: Rig | None = None):
+        self.rig = rig = rig or default_rig()
+        super().__init__(rate_hz, rig.valve.command_limit_v)
         self.params = params or load_plant_params()
+        self._wire_v = (rig.valve.full_scale_v, self.params.valve.spool_limit_v)
         self.plant = TablePlant(self.params, specimen_mass_kg, control_rate_hz=rate_hz, seed=seed)
         self.hold_setpoint_v = hold_setpoint_v
         self._pending_v = 0.0
@@ -47,7 +57,11 @@ class InProcessDriver(Driver):
     def _spool_command(self) -> float:
         if self.mode is ValveMode.ACTIVE:
             return self._pending_v
-        return wire.roundtrip_valve(self.hold_setpoint_v)
+        return self._to_spool(self.hold_setpoint_v)
+
+    def _to_spool(self, cmd_v: float) -> float:
+        sent_fs, valve_fs = self._wire_v
+        return wire.decode_valve(wire.encode_valve(cmd_v, sent_fs), valve_fs)
 
     def _read(self, timeout_s: float | None) -> Sample:
         if self._first:
@@ -63,10 +77,13 @@ class InProcessDriver(Driver):
         return s
 
     def _write(self, valve_cmd_v: float) -> None:
-        self._pending_v = wire.roundtrip_valve(valve_cmd_v)
+        self._pending_v = self._to_spool(valve_cmd_v)
 
     def _set_mode(self, mode: ValveMode) -> None:
         pass
+
+    def _set_hydraulics(self, on: bool) -> None:
+        self.plant.set_hydraulics(on)
 
     def _health(self) -> dict:
         return {"t_s": self.plant.t_s, "backend": "sim"}

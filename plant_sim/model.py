@@ -323,3 +323,39 @@ class TablePlant:
     @property
     def packed_params(self) -> np.ndarray:
         return self._p.copy()
+
+    # -- hydraulic supply ----------------------------------------------------------------
+    #: Supply pressure of an unloaded power unit [Pa] (chosen): with the pump unloaded, or the
+    #: supply dumped to tank, the P-line sits at the unloading valve's pressure drop above the
+    #: return line -- 0.3-0.7 MPa at rated flow for the usual unloading and dump valves.  0.5 MPa
+    #: is 2.4 % of the rated supply; the actuator's force falls from p_s A_p to 5.5 kN.
+    UNLOADED_SUPPLY_PA = 0.5e6
+
+    def set_supply_pressure(self, supply_pa: float) -> None:
+        """Run the plant from a supply at ``supply_pa`` instead of the rated ``p_s``.
+
+        The orifice law of Eq. 3 is Q = C_d w x sqrt((p_s - sign(x) p_L) / rho).  Table 1's
+        flow gain k_q is its no-load gain at the rated supply p_r, so at another supply
+        p_s the same law reads Q = k_q sqrt(p_s / p_r) x sqrt(1 - sign(x) p_L / p_s): the
+        packed p_s and k_q change together and the compiled derivative needs no change.
+        The normalised form divides by p_s, so ``supply_pa`` must be > 0; an unloaded supply
+        is not at zero but at :attr:`UNLOADED_SUPPLY_PA`.  The model keeps the symmetric-valve
+        relation p_1 + p_2 = p_s and does not represent cavitation.  Writes two floats, so it is real-time
+        safe between two ``advance`` calls.
+        """
+        ps = float(supply_pa)
+        if not (ps > 0.0 and math.isfinite(ps)):
+            raise ValueError(f"supply pressure must be a finite value > 0 Pa, got {supply_pa}")
+        rated = self.params.hydraulics.supply_pressure_pa
+        self._p[_PS] = ps
+        self._p[_KQ] = self.params.valve.flow_gain_m3_s_v * math.sqrt(ps / rated)
+
+    def set_hydraulics(self, on: bool) -> None:
+        """Hydraulic power on (rated supply) or off (unloaded supply, :attr:`UNLOADED_SUPPLY_PA`)."""
+        self.set_supply_pressure(self.params.hydraulics.supply_pressure_pa if on
+                                 else self.UNLOADED_SUPPLY_PA)
+
+    @property
+    def supply_pressure_pa(self) -> float:
+        """The supply pressure the plant runs from now [Pa]."""
+        return float(self._p[_PS])

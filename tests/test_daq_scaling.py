@@ -3,6 +3,7 @@ library is absent.  The hardware path itself is untested: there is no card or ru
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import inspect
 from pathlib import Path
@@ -11,6 +12,9 @@ import pytest
 
 from drivers import DriverOpenError, get_driver_class
 from drivers.daq import DaqDriver, LinearScale, build_channel_map
+from drivers.rig import load_rig
+
+RIG = load_rig()
 
 ARGS = dict(device="Dev1", valve_channel="Dev1/ao0", disp_channel="Dev1/ai0", acc_channel="Dev1/ai1",
             dp_channel="Dev1/ai2", disp_m_per_v=0.025, acc_m_s2_per_v=3.92266, dp_pa_per_v=2.1e6)
@@ -57,8 +61,9 @@ def test_constructor_checks_and_registry():
     assert d.paces_loop and not d.lockstep and not d.is_open
     with pytest.raises(DriverOpenError, match="terminal_config"):
         DaqDriver(terminal_config="diff")
-    with pytest.raises(DriverOpenError, match="input_range_v"):
-        DaqDriver(input_range_v=20.0)
+    wide = dataclasses.replace(RIG, sensors=dataclasses.replace(RIG.sensors, full_scale_v=20.0))
+    with pytest.raises(DriverOpenError, match="sensors.full_scale_v"):
+        DaqDriver(rig=wide)
 
 
 def test_shipped_rig_config_keys_are_constructor_arguments():

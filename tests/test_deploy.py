@@ -22,7 +22,8 @@ from plant_sim import hil
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
-SERVICE_CONFIGS = sorted((DEPLOY / "config").glob("*.toml"))
+RIG_FILE = DEPLOY / "config" / "rig.toml"   # the rig description the configs name, not a config
+SERVICE_CONFIGS = sorted(p for p in (DEPLOY / "config").glob("*.toml") if p != RIG_FILE)
 PLANT_SIM_CONFIGS = sorted((DEPLOY / "plant-sim").glob("*.toml"))
 UNITS = {"controller": DEPLOY / "systemd" / "shaketable-controller.service",
          "plant-sim": DEPLOY / "systemd" / "shaketable-plant-sim.service"}
@@ -126,6 +127,8 @@ def test_every_shipped_serve_or_plant_sim_config_loads():
             C.load_config(path)
         elif kind == "plant-sim":
             hil.load_config(path)
+        elif path == RIG_FILE:
+            continue
         else:
             assert DEPLOY / "config" not in path.parents and DEPLOY / "plant-sim" not in path.parents, \
                 f"{path} is in deploy/ but is neither a service nor a plant-sim config"

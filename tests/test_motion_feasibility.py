@@ -14,9 +14,9 @@ import pytest
 
 from controller.motion import InfeasibleRecord, check_feasibility, prepare
 from controller.motion.records import GroundMotion
-from plant_sim.params import load_plant_params
+from drivers.rig import load_rig
 
-PLANT = load_plant_params()
+PLANT = load_rig()  # the rig description the limits derive from
 MARGIN = 0.9
 
 

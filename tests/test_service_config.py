@@ -91,7 +91,8 @@ def test_load_config_names_file_and_key(tmp_path):
 
 
 def test_backend_tables_pass_through_untouched():
-    cfg = C.parse_config({"driver": {"backend": "can", "can": {"channel": "vcan0", "node_ids": [1, 2]}}})
+    cfg = C.parse_config({"driver": {"backend": "can", "can": {"channel": "vcan0", "node_ids": [1, 2]}},
+                          "rig": {"path": "rig.toml"}})
     assert dict(cfg.driver.can) == {"channel": "vcan0", "node_ids": [1, 2]}
 
 
@@ -131,15 +132,18 @@ def test_every_key_has_unit_doc_and_appears_in_the_reference_table():
     assert "| `safety.stroke_margin_m` | `0.02` | m |" in table
 
 
-@pytest.mark.parametrize("path", sorted((REPO / "deploy" / "config").glob("*.toml")),
-                         ids=lambda p: p.name)
+# deploy/config/rig.toml is the rig description the configs name (drivers/rig.py), not a config.
+EXAMPLES = sorted(p for p in (REPO / "deploy" / "config").glob("*.toml") if p.name != "rig.toml")
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)
 def test_example_configs_load(path):
     cfg = C.load_config(path)
     assert cfg.origin == str(path)
 
 
 def test_a_sim_lockstep_example_exists():
-    clocks = {C.load_config(p).loop.clock for p in (REPO / "deploy" / "config").glob("*.toml")}
+    clocks = {C.load_config(p).loop.clock for p in EXAMPLES}
     assert "lockstep" in clocks
 
 
@@ -148,12 +152,13 @@ def test_backend_options_are_checked_against_the_driver_at_start():
     from plant_sim.params import load_plant_params
 
     plant = load_plant_params()
-    cfg = C.parse_config({"driver": {"backend": "can", "can": {"channel": "vcan9", "bogus": 1}}})
+    cfg = C.parse_config({"driver": {"backend": "can", "can": {"channel": "vcan9", "bogus": 1}},
+                          "loop": {"clock": "lockstep"}})
     with pytest.raises(C.ConfigError) as info:
         build_driver(cfg, plant, 0.0)
     assert info.value.key == "driver.can.bogus" and "accepted:" in str(info.value)
     ok = C.parse_config({"driver": {"backend": "can", "can": {"channel": "vcan9"}},
-                         "loop": {"rate_hz": 2000}})
+                         "loop": {"rate_hz": 2000, "clock": "lockstep"}})
     drv = build_driver(ok, plant, 0.0)
     assert drv.rate_hz == 2000 and not drv.is_open
 

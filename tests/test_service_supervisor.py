@@ -10,11 +10,11 @@ import pytest
 from controller.service.config import parse_config
 from controller.service.supervisor import Cause, SafetyLimits, Supervisor, Tier
 from drivers.base import Sample, Valid
-from plant_sim.params import load_plant_params
+from drivers.rig import load_rig
 
 RATE_HZ = 1000
 DT = 1.0 / RATE_HZ
-PLANT = load_plant_params()
+PLANT = load_rig()  # the rig description the limits derive from
 
 
 def limits(**safety) -> SafetyLimits:

@@ -1,7 +1,8 @@
 """Can the table follow this motion?  Stroke, velocity and actuator-force demands vs the limits.
 
 The demands of a prepared motion (:class:`~controller.motion.preprocess.PreparedMotion`) at its
-scale, against the table's rated limits (``plant_params.table``):
+scale, against the table's rated limits (``rig.table`` of the rig description,
+:mod:`drivers.rig` -- the ratings of the table, never the simulator's physical truth):
 
 * stroke: max |d_t|, d_t the double integral of the desired acceleration, vs ``stroke_m``;
 * velocity: max |v_t| vs ``velocity_limit_m_s``;
@@ -12,7 +13,7 @@ scale, against the table's rated limits (``plant_params.table``):
       F_a = m_t a_t + m_s (a_t + a_s) + k d_t
 
   where a_t + a_s is the absolute acceleration of the specimen, taken from the linear SDOF
-  response of the specimen (``plant_params.specimen`` frequency and damping, the given mass)
+  response of the specimen (``rig.specimen`` frequency and damping, the given mass)
   to the desired table motion.  This is the force a perfect controller would need; the oil
   column, friction and tracking error are left out, which is one reason for the margin.
 
@@ -31,8 +32,8 @@ import numpy as np
 
 from controller.motion.preprocess import PreparedMotion
 from controller.motion.spectrum import sdof_response
+from drivers.rig import Rig
 from plant_sim.linear import specimen_stiffness_damping
-from plant_sim.params import PlantParams
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,7 @@ class LimitCheck:
     """One demand against one rated limit."""
 
     quantity: str    # "table displacement", "table velocity", "actuator force"
-    parameter: str   # the plant parameter, e.g. "table.stroke_m"
+    parameter: str   # the rig file's key, e.g. "table.stroke_m"
     unit: str
     demand: float    # peak demand at the prepared motion's scale
     limit: float     # rated value
@@ -105,9 +106,9 @@ class InfeasibleRecord(ValueError):
         return self.report.max_scale
 
 
-def actuator_force_n(prepared: PreparedMotion, plant_params: PlantParams, specimen_mass_kg: float) -> np.ndarray:
+def actuator_force_n(prepared: PreparedMotion, rig: Rig, specimen_mass_kg: float) -> np.ndarray:
     """Actuator force history F_a [N] a perfect controller needs for the motion (module docstring)."""
-    t, s = plant_params.table, plant_params.specimen
+    t, s = rig.table, rig.specimen
     force = t.mass_kg * prepared.acc_m_s2 + t.centring_stiffness_n_m * prepared.disp_m
     if specimen_mass_kg > 0.0:
         u, v = sdof_response(prepared.acc_m_s2, prepared.dt_s, s.natural_freq_hz, s.damping_ratio)
@@ -116,7 +117,7 @@ def actuator_force_n(prepared: PreparedMotion, plant_params: PlantParams, specim
     return force
 
 
-def check_feasibility(prepared: PreparedMotion, plant_params: PlantParams, specimen_mass_kg: float,
+def check_feasibility(prepared: PreparedMotion, rig: Rig, specimen_mass_kg: float,
                       margin: float = 0.9, raise_if_infeasible: bool = True) -> FeasibilityReport:
     """Check a prepared motion against the table's stroke, velocity and force limits.
 
@@ -128,12 +129,12 @@ def check_feasibility(prepared: PreparedMotion, plant_params: PlantParams, speci
         raise ValueError(f"specimen mass must be a finite value >= 0 kg, got {specimen_mass_kg!r}")
     if not 0.0 < margin <= 1.0:
         raise ValueError(f"margin must be in (0, 1], got {margin!r}")
-    t = plant_params.table
+    t = rig.table
     demands = (
         ("table displacement", "table.stroke_m", "m", prepared.peak_disp_m, t.stroke_m),
         ("table velocity", "table.velocity_limit_m_s", "m/s", prepared.peak_vel_m_s, t.velocity_limit_m_s),
         ("actuator force", "table.force_limit_n", "N",
-         float(np.max(np.abs(actuator_force_n(prepared, plant_params, specimen_mass_kg)))), t.force_limit_n),
+         float(np.max(np.abs(actuator_force_n(prepared, rig, specimen_mass_kg)))), t.force_limit_n),
     )
     checks = tuple(LimitCheck(q, p, u, float(d), float(lim), margin * float(lim)) for q, p, u, d, lim in demands)
     report = FeasibilityReport(prepared.name, prepared.scale, float(specimen_mass_kg), float(margin), checks)

@@ -105,9 +105,19 @@ class DriverConfig:
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """[plant] the plant parameter file the safety limits (and the sim driver) derive from."""
+    """[plant] the simulated plant's physical truth (the sim driver's); the limits read [rig]."""
 
     params_path: str = _key("", "", "plant parameter TOML; empty = plant_sim/params.toml")
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """[rig] the rig description: ratings, sensor ranges, command limit, valve (drivers/rig.py)."""
+
+    path: str = _key("", "", "rig file the safety limits, feasibility check, controller design and "
+                     "driver scaling read; relative to this file's directory; empty = "
+                     "drivers/rig.toml, allowed only for a simulated plant (driver `sim`, or "
+                     "clock `lockstep`)")
 
 
 @dataclass(frozen=True)
@@ -215,6 +225,7 @@ class ServiceConfig:
     loop: LoopConfig = field(default_factory=LoopConfig)
     driver: DriverConfig = field(default_factory=DriverConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
+    rig: RigConfig = field(default_factory=RigConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
@@ -346,6 +357,10 @@ def _cross_checks(cfg: ServiceConfig) -> None:
         raise ConfigError("loop.sched_fifo_priority", "must be 0 with clock = \"lockstep\"")
     if lp.clock == "lockstep" and cfg.driver.backend == "daq":
         raise ConfigError("loop.clock", "lockstep needs a simulated plant (driver.backend sim or can)")
+    if cfg.driver.backend != "sim" and lp.clock != "lockstep" and not cfg.rig.path:
+        # A real table's ratings must never silently be the simulator's.
+        raise ConfigError("rig.path", f"driver.backend = \"{cfg.driver.backend}\" drives a real rig: "
+                          "name its rig file (a copy of drivers/rig.toml with the table's ratings)")
     period_s = 1.0 / lp.rate_hz
     if lp.spin_us * 1e-6 >= period_s:
         raise ConfigError("loop.spin_us", f"must be shorter than the period ({period_s * 1e6:g} us)")
@@ -485,6 +500,6 @@ def reference_markdown() -> str:
 
 
 __all__ = ["ConfigError", "ServiceConfig", "LoopConfig", "DriverConfig", "SimDriverConfig",
-           "PlantConfig", "ControllerConfig", "SafetyConfig", "RecordingConfig", "OperatorConfig",
+           "PlantConfig", "RigConfig", "ControllerConfig", "SafetyConfig", "RecordingConfig", "OperatorConfig",
            "LoggingConfig", "parse_config", "load_config", "to_dict", "to_json",
            "reference_markdown", "configure_logging", "LOOP_RATES_HZ", "CLOCK_POLICIES"]

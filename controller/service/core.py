@@ -108,20 +108,36 @@ ControllerFactory = Callable[..., Any]
 DriverFactory = Callable[[ServiceConfig, Any, float], Any]
 
 
-def build_driver(config: ServiceConfig, plant_params: Any, specimen_mass_kg: float) -> Any:
-    """The configured driver (not opened).  Backend options are checked against the
-    driver's constructor so an unknown key is a ConfigError naming it."""
+def load_service_rig(config: ServiceConfig) -> Any:
+    """The rig description ``[rig] path`` names (drivers/rig.toml if empty); a bad file is a
+    ConfigError on ``rig.path``."""
+    from drivers.rig import RigError, load_rig, resolve_rig_path
+
+    try:
+        return load_rig(resolve_rig_path(config.rig.path, config.origin))
+    except RigError as exc:
+        raise ConfigError("rig.path", str(exc)) from None
+
+
+def build_driver(config: ServiceConfig, plant_params: Any, specimen_mass_kg: float,
+                 rig: Any = None) -> Any:
+    """The configured driver (not opened), scaled by the rig description (``rig``, else the
+    one the config names).  Backend options are checked against the driver's constructor so
+    an unknown key is a ConfigError naming it."""
     from drivers import get_driver_class
 
     backend = config.driver.backend
     cls = get_driver_class(backend)
     rate = config.loop.rate_hz
+    rig = rig or load_service_rig(config)
     if backend == "sim":
         sim = config.driver.sim
         return cls(rate_hz=rate, specimen_mass_kg=specimen_mass_kg, seed=sim.seed,
-                   params=plant_params, hold_setpoint_v=sim.hold_setpoint_v)
+                   params=plant_params, hold_setpoint_v=sim.hold_setpoint_v, rig=rig)
     options = dict(getattr(config.driver, backend))
     params = inspect.signature(cls).parameters
+    if "rig" in options:
+        raise ConfigError(f"driver.{backend}.rig", "the rig file is named in [rig] path")
     takes_any = any(p.kind is p.VAR_KEYWORD for p in params.values())
     if not takes_any:
         for k in options:
@@ -130,14 +146,16 @@ def build_driver(config: ServiceConfig, plant_params: Any, specimen_mass_kg: flo
                                   f"(accepted: {', '.join(n for n in params if n != 'rate_hz')})")
     if "rate_hz" in params or takes_any:
         options.setdefault("rate_hz", rate)
+    if "rig" in params or takes_any:
+        options["rig"] = rig
     return cls(**options)
 
 
 def default_controller_factory(kind: str, dt_s: float, *, params: Any = None,
-                               plant_params: Any = None) -> Any:
+                               rig: Any = None) -> Any:
     from controller.api import build_controller
 
-    return build_controller(kind, dt_s, params=params, plant_params=plant_params)
+    return build_controller(kind, dt_s, params=params, rig=rig)
 
 
 class ServiceCore:
@@ -148,7 +166,7 @@ class ServiceCore:
         on_event, on_telemetry: callbacks (also settable as attributes before start()).
         driver_factory: ``f(config, plant_params, specimen_mass_kg) -> Driver``; default
             :func:`build_driver`.  Tests inject fault-injecting drivers here.
-        controller_factory: ``f(kind, dt_s, params=..., plant_params=...) -> Controller``;
+        controller_factory: ``f(kind, dt_s, params=..., rig=...) -> Controller``;
             default ``controller.api.build_controller``.
         command_timeout_s: longest wait for the loop to apply a command.
 
@@ -169,6 +187,7 @@ class ServiceCore:
         self._controller_factory = controller_factory or default_controller_factory
         self.command_timeout_s = command_timeout_s
         self.plant_params = load_plant_params(config.plant.params_path or None)
+        self.rig = load_service_rig(config)  # the limits, feasibility and design read this
         self.dt_s = 1.0 / config.loop.rate_hz
         self._controller_params = self._load_controller_params()
         self._mass_kg = config.driver.sim.specimen_mass_kg if config.driver.backend == "sim" else 0.0
@@ -424,7 +443,7 @@ class ServiceCore:
         # (e.g. K_u outside its projection box) is refused here, not at start.
         for kind in CONTROLLER_KINDS:
             try:
-                self._controller_factory(kind, self.dt_s, params=new, plant_params=self.plant_params)
+                self._controller_factory(kind, self.dt_s, params=new, rig=self.rig)
             except Exception as exc:
                 raise CommandError("bad_args", f"params rejected by {kind}: {exc}") from None
         self._controller_params = new
@@ -476,9 +495,9 @@ class ServiceCore:
         c = self.config.controller
         return load_controller_params(c.fixed_path or None, c.tuned_path or None)
 
-    def _limits(self, mass_kg: float, command_limit_v: float = 10.0) -> SafetyLimits:
+    def _limits(self, mass_kg: float, command_limit_v: float | None = None) -> SafetyLimits:
         try:
-            return SafetyLimits.derive(self.config.safety, self.plant_params, mass_kg,
+            return SafetyLimits.derive(self.config.safety, self.rig, mass_kg,
                                        self.config.loop.rate_hz, command_limit_v)
         except ValueError as exc:
             raise ConfigError("safety", str(exc)) from None
@@ -496,7 +515,7 @@ class ServiceCore:
     def _new_controller(self, kind: str, desired: np.ndarray) -> Any:
         try:
             ctrl = self._controller_factory(kind, self.dt_s, params=self._controller_params,
-                                            plant_params=self.plant_params)
+                                            rig=self.rig)
             ctrl.load(desired)
         except Exception as exc:
             raise CommandError("bad_args", f"controller {kind}: {exc}") from None
@@ -537,7 +556,7 @@ class ServiceCore:
             check = getattr(motion, "check_feasibility", None)
             if check is not None:
                 try:
-                    check(prepared, self.plant_params, mass_kg)
+                    check(prepared, self.rig, mass_kg)
                 except ValueError as exc:
                     raise CommandError("infeasible", str(exc)) from None
         prov = dict(getattr(prepared, "provenance", {}) or {})

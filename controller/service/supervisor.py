@@ -98,7 +98,7 @@ def cause_names(flags: int) -> list[str]:
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """Thresholds in SI units and in cycles, derived once from the config and the plant."""
+    """Thresholds in SI units and in cycles, derived once from the config and the rig."""
 
     dt_s: float
     stroke_m: float
@@ -122,17 +122,21 @@ class SafetyLimits:
     dp_range_pa: float
 
     @classmethod
-    def derive(cls, safety: Any, plant: Any, specimen_mass_kg: float, rate_hz: float,
-               command_limit_v: float = 10.0) -> "SafetyLimits":
-        """Limits from ``[safety]`` (a SafetyConfig) where set, else from the plant parameters.
+    def derive(cls, safety: Any, rig: Any, specimen_mass_kg: float, rate_hz: float,
+               command_limit_v: float | None = None) -> "SafetyLimits":
+        """Limits from ``[safety]`` (a SafetyConfig) where set, else from the rig description
+        (a :class:`drivers.rig.Rig`: the table's ratings, never the simulator's truth).
 
         Derived defaults: stroke = table.stroke_m; braking deceleration = the rated force
         over the table mass (the simulated table, valve closed at 1.3 m/s, stops at about
         twice that, through the oil column); velocity = the rated table velocity;
-        acceleration = 90 % of the accelerometer range; force = 90 % of p_s A_p.
+        acceleration = 90 % of the accelerometer range; force = 90 % of p_s A_p; command
+        limit = valve.command_limit_v.
         """
         dt = 1.0 / rate_hz
-        t, h, sn = plant.table, plant.hydraulics, plant.sensors
+        t, h, sn = rig.table, rig.hydraulics, rig.sensors
+        if command_limit_v is None:
+            command_limit_v = rig.valve.command_limit_v
         stroke = safety.stroke_m or t.stroke_m
         if safety.stroke_margin_m >= stroke:
             raise ValueError(f"safety.stroke_margin_m ({safety.stroke_margin_m} m) must be below "

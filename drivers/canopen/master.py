@@ -37,6 +37,7 @@ from drivers.base import (Driver, DriverIOError, DriverOpenError, DriverTimeout,
                           ValveMode)
 from drivers.canopen import protocol as P
 from drivers.can_transport import open_bus
+from drivers.rig import Rig, default_rig
 
 _log = logging.getLogger(__name__)
 
@@ -97,9 +98,10 @@ class CanOpenDriver(Driver):
         the valve's RPDO deadline monitoring (0x1400.5 event timer) in real time: an ACTIVE
         valve that gets no setpoint for this long (a hung loop) holds.  Off (0) in lockstep,
         where time stands still between SYNCs.
-    disp_limit_m, acc_limit_m_s2, dp_limit_pa
-        a decoded process value beyond these is a corrupt frame (counted, channel invalid);
-        the defaults are the sensor ranges of plant_sim/params.toml.
+    rig
+        the rig description (:mod:`drivers.rig`; default drivers/rig.toml): the command limit,
+        the valve's volts per percent, and the sensor ranges beyond which a decoded process
+        value is a corrupt frame (counted, channel invalid).
     bus_options
         extra keyword arguments for the python-can bus.
     """
@@ -110,11 +112,10 @@ class CanOpenDriver(Driver):
                  master_node_id: int = P.DEFAULT_MASTER_NODE_ID, heartbeat_period_ms: int = 50,
                  heartbeat_timeout_ms: int = 250, lockstep: bool = False,
                  lockstep_timeout_s: float = 2.0, sdo_timeout_s: float = 0.3,
-                 hold_setpoint_v: float = 0.0, command_limit_v: float = 10.0,
-                 disp_limit_m: float = 0.25, acc_limit_m_s2: float = 39.2266,
-                 dp_limit_pa: float = 21.0e6, rpdo_timeout_ms: int = 20,
+                 hold_setpoint_v: float = 0.0, rig: Rig | None = None, rpdo_timeout_ms: int = 20,
                  bus_options: dict | None = None):
-        super().__init__(rate_hz, command_limit_v)
+        self.rig = rig = rig or default_rig()
+        super().__init__(rate_hz, rig.valve.command_limit_v)
         ids = (valve_node_id, lvdt_node_id, accel_node_id, master_node_id)
         if len(set(ids)) != 4 or not all(1 <= i <= 127 for i in ids):
             raise DriverOpenError(f"CAN node ids must be distinct and in 1..127, got {ids}")
@@ -141,9 +142,10 @@ class CanOpenDriver(Driver):
         self.lvdt = _NodeInfo(lvdt_node_id, "lvdt", P.EDS_LVDT, P.PROFILE_CIA404, _BIT_LVDT)
         self.accel = _NodeInfo(accel_node_id, "accel", P.EDS_ACCEL, P.PROFILE_CIA404, _BIT_ACCEL)
         self.nodes = (self.valve, self.lvdt, self.accel)
-        self._disp_limit_counts = math.ceil(disp_limit_m / wire.DISP_M_PER_COUNT)
-        self._acc_limit_counts = math.ceil(acc_limit_m_s2 / wire.ACC_M_S2_PER_COUNT)
-        self._dp_limit_counts = math.ceil(dp_limit_pa / wire.DP_PA_PER_COUNT)
+        sn = rig.sensors
+        self._disp_limit_counts = math.ceil(sn.lvdt_range_m / wire.DISP_M_PER_COUNT)
+        self._acc_limit_counts = math.ceil(sn.accel_range_m_s2 / wire.ACC_M_S2_PER_COUNT)
+        self._dp_limit_counts = math.ceil(sn.dp_range_pa / wire.DP_PA_PER_COUNT)
         self._bus = None
         self._rx_lock = threading.Lock()
         self._hb_stop = threading.Event()
@@ -270,7 +272,7 @@ class CanOpenDriver(Driver):
         sdo[0x1017].raw = self.heartbeat_period_ms
         if n is self.valve:
             sdo[0x1016][1].raw = P.heartbeat_consumer_entry(self.master_node_id, self.heartbeat_timeout_ms)
-            sdo[0x6314][1].raw = wire.encode_valve(self.hold_setpoint_v)
+            sdo[0x6314][1].raw = wire.encode_valve(self.hold_setpoint_v, self.rig.valve.full_scale_v)
             sdo[0x1400][5].raw = 0 if self.lockstep else self.rpdo_timeout_ms
             state = P.ValveState.from_status_word(sdo[0x6041].raw)
             if state is P.ValveState.FAULT:
@@ -593,7 +595,7 @@ class CanOpenDriver(Driver):
             self._status_mismatch = 0
 
     def _write(self, valve_cmd_v: float) -> None:
-        self._setpoint_counts = wire.encode_valve(valve_cmd_v)
+        self._setpoint_counts = wire.encode_valve(valve_cmd_v, self.rig.valve.full_scale_v)
         self._send_rpdo()
 
     def _set_mode(self, mode: ValveMode) -> None:
