@@ -81,3 +81,136 @@ def test_open_without_nidaqmx_is_a_clear_open_error():
     with pytest.raises(DriverOpenError, match=r"needs NI-DAQmx.*pip install \.\[daq\]"):
         d.open()
     assert not d.is_open
+
+
+# -- the driver's calls into nidaqmx, against a stand-in for NI's library -----------------------
+# The stand-in sits exactly where NI's runtime would (drivers.daq._import_nidaqmx): it records
+# what the driver asks of each task.  Whether a real card does the same is untested here.
+class _FakeTask:
+    def __init__(self, lib, name):
+        self.lib, self.name, self.channels, self.writes = lib, name, [], []
+        self.ai_channels = self.ao_channels = self.do_channels = self
+        self.timing = self
+        self.in_stream = self.out_stream = self
+        self.started = self.closed = False
+        lib.tasks[name] = self
+
+    # channel and timing set-up
+    def add_ai_voltage_chan(self, ch, **kw):
+        self.channels.append((ch, kw))
+
+    add_ao_voltage_chan = add_ai_voltage_chan
+
+    def add_do_chan(self, ch, **kw):
+        self.channels.append((ch, kw))
+
+    def cfg_samp_clk_timing(self, rate, **kw):
+        self.rate = rate
+
+    def start(self):
+        self.started = True
+
+    def close(self):
+        self.closed = True
+
+    def write(self, value):               # a DO task's static write
+        self.writes.append(value)
+
+    def wait_for_next_sample_clock(self, timeout):
+        return False
+
+
+class _FakeNidaqmx:
+    def __init__(self, ai_volts):
+        import types
+
+        self.tasks: dict[str, _FakeTask] = {}
+        self.ao_volts: list[float] = []
+        lib = self
+        self.constants = types.SimpleNamespace(
+            TerminalConfiguration=types.SimpleNamespace(DIFF="diff", RSE="rse", NRSE="nrse",
+                                                        PSEUDO_DIFF="pdiff", DEFAULT="default"),
+            AcquisitionType=types.SimpleNamespace(HW_TIMED_SINGLE_POINT="hwtsp"))
+
+        class Reader:
+            def __init__(self, stream):
+                pass
+
+            def read_one_sample(self, buf, timeout):
+                buf[:] = ai_volts
+
+        class Writer:
+            def __init__(self, stream):
+                pass
+
+            def write_one_sample(self, v, timeout=None):
+                lib.ao_volts.append(v)
+
+        self.stream_readers = types.SimpleNamespace(AnalogMultiChannelReader=Reader)
+        self.stream_writers = types.SimpleNamespace(AnalogSingleChannelWriter=Writer)
+
+    def Task(self, name):
+        return _FakeTask(self, name)
+
+
+@pytest.fixture
+def fake_ni(monkeypatch):
+    def install(ai_volts):
+        lib = _FakeNidaqmx(ai_volts)
+        monkeypatch.setattr("drivers.daq._import_nidaqmx", lambda: lib)
+        return lib
+    return install
+
+
+def test_hydraulics_line_follows_the_interlock(fake_ni):
+    lib = fake_ni([0.0, 0.0, 0.0])
+    d = DaqDriver(enable_line="Dev1/port0/line0", hydraulics_line="Dev1/port0/line1")
+    d.open()
+    hyd, enable = lib.tasks["shaketable-hydraulics"], lib.tasks["shaketable-enable"]
+    assert hyd.channels[0][0] == "Dev1/port0/line1" and enable.channels[0][0] == "Dev1/port0/line0"
+    assert hyd.writes == [True]                # supply on while the service supervises
+    d.enable()
+    d.set_hydraulics(False)                    # the interlock's output
+    assert hyd.writes == [True, False] and enable.writes == [False, True]
+    assert d.health()["hydraulics"] == "off"
+    d.set_hydraulics(True)                     # operator reset
+    assert hyd.writes[-1] is True and d.health()["hydraulics"] == "on"
+    d.close()
+    assert hyd.writes[-1] is False and hyd.closed   # no supervision, no supply
+
+
+def test_without_a_hydraulics_line_switching_off_is_refused(fake_ni):
+    from drivers import DriverIOError
+
+    fake_ni([0.0, 0.0, 0.0])
+    d = DaqDriver(enable_line="Dev1/port0/line0")
+    d.open()
+    with pytest.raises(DriverIOError, match="no hydraulics-off output"):
+        d.set_hydraulics(False)
+    d.close()
+    with pytest.raises(DriverOpenError, match="different lines"):
+        DaqDriver(enable_line="Dev1/port0/line0", hydraulics_line="Dev1/port0/line0")
+
+
+def test_the_rig_description_scales_the_channels(fake_ni):
+    """Sensor ranges and zero offsets from the rig file reach the AI scaling; the valve
+    amplifier's full scale is the AO range; the command limit clamps the written command."""
+    rig = dataclasses.replace(
+        RIG, sensors=dataclasses.replace(RIG.sensors, lvdt_range_m=0.2, lvdt_offset_v=0.5,
+                                         accel_offset_v=-0.1),
+        valve=dataclasses.replace(RIG.valve, full_scale_v=8.0, command_limit_v=6.0))
+    lib = fake_ni([2.5, 0.9, -5.0])
+    d = DaqDriver(rig=rig)
+    d.open()
+    ai, ao = lib.tasks["shaketable-ai"], lib.tasks["shaketable-ao"]
+    assert [c for c, _ in ai.channels] == ["Dev1/ai0", "Dev1/ai1", "Dev1/ai2"]
+    assert all(kw["max_val"] == RIG.sensors.full_scale_v for _, kw in ai.channels)
+    assert ao.channels[0][1] == {"min_val": -8.0, "max_val": 8.0}
+    s = d.read()
+    assert s.disp_m == pytest.approx((2.5 - 0.5) * 0.2 / 10.0)
+    assert s.acc_m_s2 == pytest.approx((0.9 + 0.1) * RIG.sensors.accel_range_m_s2 / 10.0)
+    assert s.dp_pa == pytest.approx(-5.0 * RIG.sensors.dp_range_pa / 10.0)
+    d.enable()
+    d.write(9.0)
+    assert lib.ao_volts[-1] == 6.0             # clamped to the rig's command limit
+    d.close()

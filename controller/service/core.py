@@ -479,6 +479,7 @@ class ServiceCore:
             out["driver"] = self.driver.health()
         except Exception as exc:
             out["driver"] = {"error": str(exc)}
+        out["hydraulics"] = out["driver"].get("hydraulics", "unknown")  # the output as driven
         if lp.driver_open_error:
             out["driver"]["open_error"] = lp.driver_open_error
         if run is not None:
