@@ -1,0 +1,195 @@
+"""The rig description: one file, read in one place, and what reads it.
+
+The shipped drivers/rig.toml describes the table plant_sim/params.toml simulates, so the
+offline results see no mismatch; the tests below also give the service a rig file that
+deliberately differs from the simulated plant and check that the rig's numbers, not the
+plant's, set the limits, the feasibility check and the controller design.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.service import config as C
+from drivers.rig import DEFAULT_RIG_PATH, RigError, load_rig, parse_rig
+from plant_sim.model import D_T
+from plant_sim.params import load_plant_params
+
+REPO = Path(__file__).resolve().parents[1]
+RIG_DATA = tomllib.loads(DEFAULT_RIG_PATH.read_text())
+
+
+def rig_file(tmp_path: Path, **sections) -> Path:
+    """A copy of the shipped rig file with some keys changed."""
+    data = {k: dict(v) for k, v in RIG_DATA.items()}
+    for name, values in sections.items():
+        data[name].update(values)
+    lines = []
+    for name, sec in data.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {v!r}" if not isinstance(v, str) else f'{k} = "{v}"' for k, v in sec.items()]
+    p = tmp_path / "rig.toml"
+    p.write_text("\n".join(lines).replace("True", "true").replace("False", "false") + "\n")
+    return p
+
+
+def test_the_shipped_rig_describes_the_simulated_table():
+    rig, plant = load_rig(), load_plant_params()
+    assert rig.origin == str(DEFAULT_RIG_PATH)
+    for name in ("mass_kg", "stroke_m", "centring_stiffness_n_m", "velocity_limit_m_s", "force_limit_n"):
+        assert getattr(rig.table, name) == getattr(plant.table, name), name
+    assert rig.hydraulics.piston_area_m2 == plant.hydraulics.piston_area_m2
+    assert rig.hydraulics.supply_pressure_pa == plant.hydraulics.supply_pressure_pa
+    for name in ("full_scale_v", "lvdt_range_m", "accel_range_m_s2", "dp_range_pa"):
+        assert getattr(rig.sensors, name) == getattr(plant.sensors, name), name
+    assert rig.valve.full_scale_v == plant.valve.spool_limit_v
+    assert rig.valve.eds_path.is_file()
+    assert rig.sensors.lvdt_m_per_v == pytest.approx(0.025)      # 25 mm/V
+    assert rig.sensors.accel_m_s2_per_v == pytest.approx(3.92266)  # 2.5 V/g
+
+
+@pytest.mark.parametrize("change,message", [
+    ({"table": {"stroke_m": -0.1}}, r"table\.stroke_m must be > 0"),
+    ({"table": {"stroke_m": "wide"}}, r"table\.stroke_m must be a number"),
+    ({"valve": {"command_limit_v": 12.0}}, r"valve\.command_limit_v \(12 V\) must not exceed valve\.full_scale_v"),
+    ({"valve": {"product_code": 1.5}}, r"valve\.product_code must be an integer"),
+    ({"valve": {"eds": "nosuch.eds"}}, r"valve\.eds = 'nosuch\.eds' is not a file"),
+    ({"sensors": {"lvdt_offset_v": 10.0}}, r"sensors\.lvdt_offset_v must lie inside"),
+    ({"table": {"force_limit_n": 300e3}}, r"table\.force_limit_n .* exceeds what the actuator can give"),
+    ({"table": {"bogus_m": 1.0}}, r"\[table\] unknown key\(s\) \['bogus_m'\]"),
+])
+def test_a_bad_rig_file_names_the_key(tmp_path, change, message):
+    p = rig_file(tmp_path, **change)
+    with pytest.raises(RigError, match=message) as info:
+        load_rig(p)
+    assert str(p) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_missing_key_section_and_file(tmp_path):
+    data = {k: dict(v) for k, v in RIG_DATA.items()}
+    del data["sensors"]["dp_range_pa"]
+    with pytest.raises(RigError, match=r"sensors\.dp_range_pa is missing"):
+        parse_rig(data)
+    with pytest.raises(RigError, match=r"missing section \[valve\]"):
+        parse_rig({k: v for k, v in RIG_DATA.items() if k != "valve"})
+    with pytest.raises(RigError, match="cannot read the rig file"):
+        load_rig(tmp_path / "absent.toml")
+
+
+# -- the service configuration -----------------------------------------------------------------
+@pytest.mark.parametrize("backend,clock", [("can", "timer"), ("can", "driver"), ("daq", "driver")])
+def test_a_real_rig_config_without_a_rig_file_is_refused(backend, clock):
+    with pytest.raises(C.ConfigError) as info:
+        C.parse_config({"driver": {"backend": backend}, "loop": {"clock": clock}})
+    assert info.value.key == "rig.path" and f'driver.backend = "{backend}"' in str(info.value)
+
+
+def test_simulated_plants_may_use_the_shipped_rig():
+    assert C.parse_config({"driver": {"backend": "can"}, "loop": {"clock": "lockstep"}}).rig.path == ""
+    assert C.parse_config({}).rig.path == ""
+
+
+def test_serve_refuses_at_start_with_one_line(tmp_path, capsys):
+    from controller import cli
+
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text('[loop]\nclock = "driver"\n[driver]\nbackend = "daq"\n')
+    assert cli.main(["serve", "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("shaketable serve: error: rig.path:")
+
+
+def test_rig_path_is_relative_to_the_config_file(tmp_path):
+    from controller.service.core import load_service_rig
+
+    etc = tmp_path / "etc"
+    etc.mkdir()
+    rig_file(etc, table={"stroke_m": 0.2})
+    cfg_path = etc / "controller.toml"
+    cfg_path.write_text('[driver]\nbackend = "daq"\n[loop]\nclock = "driver"\n[rig]\npath = "rig.toml"\n')
+    cfg = C.load_config(cfg_path)
+    assert load_service_rig(cfg).table.stroke_m == 0.2
+    broken = C.parse_config({"rig": {"path": str(tmp_path / "none.toml")}})
+    with pytest.raises(C.ConfigError) as info:
+        load_service_rig(broken)
+    assert info.value.key == "rig.path" and "cannot read the rig file" in str(info.value)
+
+
+def test_shipped_real_rig_configs_name_a_rig_file():
+    for name in ("rig-can0.toml", "rig-daq.toml", "hil-vcan0.toml"):
+        cfg = C.load_config(REPO / "deploy" / "config" / name)
+        assert cfg.rig.path == "rig.toml"
+    assert (REPO / "deploy" / "config" / "rig.toml").resolve() == DEFAULT_RIG_PATH.resolve()
+    # The sensor ranges are no longer repeated in the driver tables.
+    for name in ("rig-can0.toml", "rig-daq.toml"):
+        text = (REPO / "deploy" / "config" / name).read_text()
+        assert not re.search(r"^(disp_limit_m|acc_limit_m_s2|dp_limit_pa|disp_m_per_v|input_range_v)\s*=",
+                             text, re.M)
+
+
+# -- a deliberate mismatch between the rig file and the simulated plant ------------------------
+def test_a_rig_that_differs_from_the_plant_is_honoured(tmp_path):
+    """The rig file says the table is short-stroked (0.06 m), slower, and heavier than the
+    simulated plant (0.25 m, 1.5 m/s, 6000 kg).  The service's limits, its feasibility check and
+    its controller design follow the rig; the plant keeps its own truth.  A run whose motion
+    the plant could follow is stopped by the stroke interlock at the rig's stroke."""
+    from controller.api import build_controller
+    from controller.controllers import reference_model
+    from controller.service.core import CommandError, ServiceCore
+
+    path = rig_file(tmp_path, table={"stroke_m": 0.06, "velocity_limit_m_s": 0.8, "mass_kg": 7000.0})
+    base = {"loop": {"clock": "lockstep"}, "rig": {"path": str(path)},
+            "recording": {"dir": str(tmp_path / "runs"), "post_trip_s": 0.2}}
+    core = ServiceCore(C.parse_config(base)).start()
+    try:
+        assert core.limits.stroke_m == 0.06 and core.limits.velocity_limit_m_s == 0.8
+        assert core.driver.plant.params.table.stroke_m == 0.25         # the plant's truth
+        # 0.6 m/s^2 at 0.5 Hz: 61 mm of displacement, beyond 90 % of the rig's stroke
+        t = np.arange(12000) / 1000.0
+        acc = (0.6 * np.sin(np.pi * t) * np.sin(np.pi * t / 12.0) ** 2).tolist()
+        # nacc1 needs 98 mm of stroke: within 90 % of the plant's 0.25 m, beyond the rig's
+        with pytest.raises(CommandError) as info:
+            core.handle("load", {"record": "nacc1", "mass_kg": 0.0})
+        assert info.value.code == "infeasible" and "table.stroke_m = 0.06" in info.value.message
+    finally:
+        core.close()
+    nominal = ServiceCore(C.parse_config({**base, "rig": {"path": ""}})).start()
+    try:
+        nominal.handle("load", {"record": "nacc1", "mass_kg": 0.0})
+    finally:
+        nominal.close()
+
+    # The controller design: the rig's table mass makes the MRAC reference model.
+    rig = load_rig(path)
+    ctrl = build_controller("mrac+tvc", 1e-3, rig=rig)
+    heavy_am, _ = reference_model(rig, ctrl.params.mrac.reference_centring_hz,
+                                  ctrl.params.mrac.reference_centring_damping)
+    nominal_am, _ = reference_model(load_rig(), ctrl.params.mrac.reference_centring_hz,
+                                    ctrl.params.mrac.reference_centring_damping)
+    assert not np.allclose(heavy_am, nominal_am)
+    assert not np.array_equal(ctrl._c, build_controller("mrac+tvc", 1e-3)._c)
+    assert np.array_equal(ctrl._c, build_controller("mrac+tvc", 1e-3,
+                                                    rig=dataclasses.replace(load_rig(path)))._c)
+
+    # The interlock at the rig's stroke, in a lockstep run of the simulated plant.
+    core = ServiceCore(C.parse_config({**base, "controller": {"check_feasibility": False}})).start()
+    try:
+        core.handle("load", {"desired_acc_m_s2": acc})
+        core.handle("arm")
+        n0 = core.runs_completed
+        core.handle("start")
+        result = core.wait_run_finished(n0, timeout_s=120)
+        assert result["end_reason"] in ("interlock:stroke", "interlock:velocity"), result["end_reason"]
+        trip = result["trips"][0]
+        assert trip["cause"] == "stroke"
+        # tripped near the rig's stop-within (0.06 - 0.02 m), far inside the plant's 0.25 m
+        assert abs(trip["values"]["predicted_stop_m"]) > 0.04
+        assert abs(core.driver.plant.x[D_T]) < 0.06
+    finally:
+        core.close()
