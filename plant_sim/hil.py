@@ -350,8 +350,16 @@ class HilSimulator(Transmitter):
         _log.warning("HIL fault %s on %s (node %d) at SYNC %d", spec.kind, role, node.node_id, self._sync_count)
         node.store.set(P.OD_FAULTS, sub, raw)
 
+    def set_hydraulics(self, on: bool) -> None:
+        """The power unit behind the simulated rig: off unloads the plant's supply
+        (:meth:`TablePlant.set_hydraulics`), on restores the rated supply.  For the CAN object
+        that models the hydraulics-off output; runs in the simulator's thread."""
+        self.plant.set_hydraulics(on)
+        _log.warning("HIL hydraulics %s at SYNC %d", "on" if on else "off", self._sync_count)
+
     def stats(self) -> dict:
         return {"mode": self.mode, **self.counters, "wake_latency": self.wake.summary(),
+                "supply_pressure_pa": self.plant.supply_pressure_pa,
                 "nodes": {n.role: dict(n.counters, nmt_state=int(n.nmt_state)) for n in self.nodes},
                 "valve_state": self.valve.state.name}
 

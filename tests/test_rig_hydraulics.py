@@ -162,3 +162,16 @@ def test_an_interlock_unloads_the_supply_and_status_shows_it(tmp_path):
         assert drivers[-1].plant.supply_pressure_pa == H.supply_pressure_pa
     finally:
         core.close()
+
+
+def test_plant_sim_exposes_the_supply_to_its_can_side():
+    """The HIL simulator's hook for the CAN object that models the hydraulics output (a
+    digital-output node or the valve's NMT stop): it unloads the plant, and its stats say so."""
+    from plant_sim.hil import HilSimulator
+
+    sim = HilSimulator(None, TablePlant(PLANT))
+    assert sim.stats()["supply_pressure_pa"] == H.supply_pressure_pa
+    sim.set_hydraulics(False)
+    assert sim.plant.supply_pressure_pa == P_OFF and sim.stats()["supply_pressure_pa"] == P_OFF
+    sim.set_hydraulics(True)
+    np.testing.assert_array_equal(sim.plant.packed_params, pack_params(PLANT, 0.0))

@@ -5,7 +5,7 @@ Typical use (the campaign and the service do exactly this)::
     from controller import motion
     gm = motion.resolve("kobe")                      # or "nacc3", "default", a file path
     prepared = motion.prepare(gm, rate_hz=1000.0, scale=0.5)
-    motion.check_feasibility(prepared, load_rig(), specimen_mass_kg=10_000.0)   # drivers.rig.load_rig
+    motion.check_feasibility(prepared, rig, specimen_mass_kg=10_000.0)  # rig = drivers.rig.load_rig()
 
 Errors: :class:`RecordError` (a record cannot be read or used) and :class:`InfeasibleRecord`
 (the table cannot follow it); both are ``ValueError`` with a one-line message.
