@@ -50,6 +50,10 @@ def build_controller(kind: str, dt_s: float = 1e-3, *,
         raise ControllerError(f"unknown controller {kind!r}; choose one of {', '.join(CONTROLLER_KINDS)}")
     p = params or load_controller_params(fixed_path, tuned_path)
     plant = rig or default_rig()  # reference_model reads table.mass_kg and specimen.*
+    if p.mrac.command_limit_v > plant.valve.command_limit_v:
+        # The controller may saturate below the rig's limit, never above it.
+        raise ControllerError(f"controller command_limit_v ({p.mrac.command_limit_v:g} V) exceeds the "
+                              f"rig's valve.command_limit_v ({plant.valve.command_limit_v:g} V, {plant.origin})")
     if kind == "tvc-paper":
         return TwoLoopController(kind, dt_s, p, plant, p.tvc_paper, None)
     if kind == "tvc-tuned":

@@ -193,3 +193,13 @@ def test_a_rig_that_differs_from_the_plant_is_honoured(tmp_path):
         assert abs(core.driver.plant.x[D_T]) < 0.06
     finally:
         core.close()
+
+
+def test_the_controller_may_not_command_beyond_the_rig(tmp_path):
+    from controller.api import build_controller
+    from controller.base import ControllerError
+
+    narrow = load_rig(rig_file(tmp_path, valve={"command_limit_v": 8.0}))
+    with pytest.raises(ControllerError, match=r"exceeds the rig's valve\.command_limit_v \(8 V"):
+        build_controller("tvc-paper", 1e-3, rig=narrow)
+    assert build_controller("tvc-paper", 1e-3).command_limit_v == load_rig().valve.command_limit_v
