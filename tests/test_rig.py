@@ -203,3 +203,21 @@ def test_the_controller_may_not_command_beyond_the_rig(tmp_path):
     with pytest.raises(ControllerError, match=r"exceeds the rig's valve\.command_limit_v \(8 V"):
         build_controller("tvc-paper", 1e-3, rig=narrow)
     assert build_controller("tvc-paper", 1e-3).command_limit_v == load_rig().valve.command_limit_v
+
+
+def test_the_valve_scale_crosses_the_wire_as_described(tmp_path):
+    """The master encodes percent with the rig's volts per 100 %; the simulated valve reads
+    percent on its own scale (plant_sim: 10 V = 100 %).  A rig that says 8 V = 100 % sends
+    4 V as 50 %, which the simulated valve runs as 5 V."""
+    from drivers.sim import InProcessDriver
+
+    rig = load_rig(rig_file(tmp_path, valve={"full_scale_v": 8.0, "command_limit_v": 8.0}))
+    with InProcessDriver(rig=rig) as drv:
+        drv.enable()
+        drv.read()
+        drv.write(4.0)
+        drv.read()
+        assert drv._active_v == 5.0
+        drv.write(9.0)                      # clamped to the rig's 8 V: 100 %
+        drv.read()
+        assert drv._active_v == 10.0
