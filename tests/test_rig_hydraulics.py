@@ -9,6 +9,7 @@ actuator driven by an open valve cannot pass p_s, so the force cannot pass A_p p
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -134,7 +135,9 @@ class NanAfter(InProcessDriver):
 def test_an_interlock_unloads_the_supply_and_status_shows_it(tmp_path):
     from controller.service.config import parse_config
     from controller.service.core import ServiceCore
+    from controller.service.ctl import format_status
     from controller.service.lifecycle import State
+    from controller.service.protocol import Reply
 
     drivers = []
 
@@ -155,6 +158,8 @@ def test_an_interlock_unloads_the_supply_and_status_shows_it(tmp_path):
         assert result["end_reason"] == "interlock:sensor_nan"
         st = core.status()
         assert st["hydraulics"] == "off" and st["safety"]["hydraulics_off"]
+        shown = format_status(Reply("1", True, core.state.value, 0, st))
+        assert re.search(r"^hydraulics\s+off$", shown, re.M), shown
         assert drivers[-1].plant.supply_pressure_pa == P_OFF
         drivers[-1].from_seq = 10 ** 9       # the sensor is repaired
         core.handle("reset")
