@@ -122,9 +122,10 @@ def test_rig_path_is_relative_to_the_config_file(tmp_path):
 
 
 def test_shipped_real_rig_configs_name_a_rig_file():
-    for name in ("rig-can0.toml", "rig-daq.toml", "hil-vcan0.toml"):
-        cfg = C.load_config(REPO / "deploy" / "config" / name)
-        assert cfg.rig.path == "rig.toml"
+    configs = [p for p in (REPO / "deploy" / "config").glob("*.toml") if p.name != "rig.toml"]
+    assert len(configs) >= 5
+    for path in configs:
+        assert C.load_config(path).rig.path == "rig.toml", path.name
     assert (REPO / "deploy" / "config" / "rig.toml").resolve() == DEFAULT_RIG_PATH.resolve()
     # The sensor ranges are no longer repeated in the driver tables.
     for name in ("rig-can0.toml", "rig-daq.toml"):
