@@ -222,3 +222,26 @@ def test_the_valve_scale_crosses_the_wire_as_described(tmp_path):
         drv.write(9.0)                      # clamped to the rig's 8 V: 100 %
         drv.read()
         assert drv._active_v == 10.0
+
+
+@pytest.mark.parametrize("change,match", [({"product_code": 0x999}, r"product code 0x00000408, expected 0x00000999"),
+                                          ({"vendor_id": 0x2A}, r"0x1018:1 vendor-ID 0x00000000, expected 0x0000002A")])
+def test_the_can_master_checks_the_valve_the_rig_file_names(tmp_path, change, match):
+    """The valve's identity in the rig file is checked against the node's 0x1018 at open
+    (against the HIL simulator's valve node, whose identity is the shipped EDS's)."""
+    from drivers import DriverOpenError
+    from test_can_master import SimThread
+
+    sim = SimThread()
+    try:
+        wrong = load_rig(rig_file(tmp_path, valve=change))
+        drv = sim.driver(rig=wrong)
+        with pytest.raises(DriverOpenError, match=match) as info:
+            drv.open()
+        assert "valve" in str(info.value) and "rig file" in str(info.value) and not drv.is_open
+        right = sim.driver()
+        right.open()
+        assert right.health()["nodes"]["valve"]["product_code"] == load_rig().valve.product_code
+        right.close()
+    finally:
+        sim.close()

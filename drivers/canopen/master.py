@@ -252,10 +252,16 @@ class CanOpenDriver(Driver):
             raise DriverOpenError(f"{n.label()}: device type 0x{device_type:08X} is not a CiA {n.profile} device")
         ident = {"vendor_id": sdo[0x1018][1].raw, "product_code": sdo[0x1018][2].raw,
                  "revision": sdo[0x1018][3].raw, "serial": sdo[0x1018][4].raw}
-        want_product = od[0x1018][2].default
+        want_product, source = od[0x1018][2].default, n.eds.name
+        if n is self.valve:  # the rig file names the valve it was rated with
+            rv = self.rig.valve
+            want_product, source = rv.product_code, f"the rig file's valve ({rv.model})"
+            if ident["vendor_id"] != rv.vendor_id:
+                raise DriverOpenError(f"{n.label()}: 0x1018:1 vendor-ID 0x{ident['vendor_id']:08X}, expected "
+                                      f"0x{rv.vendor_id:08X} from {source}")
         if ident["product_code"] != want_product:
             raise DriverOpenError(f"{n.label()}: product code 0x{ident['product_code']:08X}, expected "
-                                  f"0x{want_product:08X} from {n.eds.name}")
+                                  f"0x{want_product:08X} from {source}")
         n.identity = ident
         # The cyclic path assumes these layouts; a node configured otherwise would be decoded wrong.
         mapping = P.VALVE_TPDO_MAPPING if n is self.valve else P.SENSOR_TPDO_MAPPING
