@@ -207,6 +207,14 @@ class Driver(abc.ABC):
     def _health(self) -> dict:
         return {}
 
+    def _checked_hold_setpoint(self, hold_setpoint_v: float) -> float:
+        """A hold setpoint inside the command limit (the rig's), else DriverOpenError."""
+        v = float(hold_setpoint_v)
+        if not (math.isfinite(v) and abs(v) <= self.command_limit_v):
+            raise DriverOpenError(f"hold_setpoint_v = {hold_setpoint_v} V is outside the command limit "
+                                  f"+/-{self.command_limit_v:g} V")
+        return v
+
     def _require_open(self) -> None:
         if not self.is_open:
             raise DriverIOError(f"{type(self).__name__} is not open")

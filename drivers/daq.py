@@ -167,7 +167,7 @@ class DaqDriver(Driver):
         self.device = device
         self.terminal_config = terminal_config
         self.input_range_v = sn.full_scale_v
-        self.hold_setpoint_v = float(hold_setpoint_v)
+        self.hold_setpoint_v = self._checked_hold_setpoint(hold_setpoint_v)
         self.channels = build_channel_map(device, valve_channel, disp_channel, acc_channel, dp_channel,
                                           sn.lvdt_m_per_v, sn.accel_m_s2_per_v, sn.dp_pa_per_v,
                                           sn.lvdt_offset_v, sn.accel_offset_v, sn.dp_offset_v,

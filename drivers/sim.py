@@ -39,7 +39,7 @@ class InProcessDriver(Driver):
         self.params = params or load_plant_params()
         self._wire_v = (rig.valve.full_scale_v, self.params.valve.spool_limit_v)
         self.plant = TablePlant(self.params, specimen_mass_kg, control_rate_hz=rate_hz, seed=seed)
-        self.hold_setpoint_v = hold_setpoint_v
+        self.hold_setpoint_v = self._checked_hold_setpoint(hold_setpoint_v)
         self._pending_v = 0.0
         self._active_v = 0.0
         self._first = True

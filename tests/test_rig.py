@@ -245,3 +245,15 @@ def test_the_can_master_checks_the_valve_the_rig_file_names(tmp_path, change, ma
         right.close()
     finally:
         sim.close()
+
+
+def test_a_hold_setpoint_beyond_the_rig_command_limit_is_refused(tmp_path):
+    from drivers import DriverOpenError
+    from drivers.daq import DaqDriver
+    from drivers.sim import InProcessDriver
+
+    narrow = load_rig(rig_file(tmp_path, valve={"command_limit_v": 2.0}))
+    for cls in (InProcessDriver, DaqDriver):
+        with pytest.raises(DriverOpenError, match=r"hold_setpoint_v = 2.5 V is outside the command limit \+/-2 V"):
+            cls(hold_setpoint_v=2.5, rig=narrow)
+        assert cls(hold_setpoint_v=-2.0, rig=narrow).hold_setpoint_v == -2.0
