@@ -135,25 +135,45 @@ def test_shipped_real_rig_configs_name_a_rig_file():
 
 
 # -- a deliberate mismatch between the rig file and the simulated plant ------------------------
+#: The rig file says the table is short-stroked (0.06 m), slower and heavier than the
+#: simulated plant (0.25 m, 1.5 m/s, 6000 kg).
+MISMATCH = {"table": {"stroke_m": 0.06, "velocity_limit_m_s": 0.8, "mass_kg": 7000.0}}
+
+
+def short_stroke_motion() -> list[float]:
+    """0.6 m/s^2 at 0.5 Hz, ramped over 12 s: 61 mm of displacement, which the simulated
+    0.25 m table follows and the rig file's 0.06 m stroke does not allow."""
+    t = np.arange(12000) / 1000.0
+    return (0.6 * np.sin(np.pi * t) * np.sin(np.pi * t / 12.0) ** 2).tolist()
+
+
+def assert_stroke_interlock_at_the_rigs_stroke(core) -> None:
+    core.handle("load", {"desired_acc_m_s2": short_stroke_motion()})
+    core.handle("arm")
+    n0 = core.runs_completed
+    core.handle("start")
+    result = core.wait_run_finished(n0, timeout_s=180)
+    assert result["end_reason"] == "interlock:stroke", result["end_reason"]
+    trip = result["trips"][0]
+    # tripped at the rig's stop-within (0.06 - 0.02 m), far inside the plant's 0.25 m
+    assert 0.04 < abs(trip["values"]["predicted_stop_m"]) and abs(trip["values"]["disp_m"]) < 0.06
+
+
 def test_a_rig_that_differs_from_the_plant_is_honoured(tmp_path):
-    """The rig file says the table is short-stroked (0.06 m), slower, and heavier than the
-    simulated plant (0.25 m, 1.5 m/s, 6000 kg).  The service's limits, its feasibility check and
-    its controller design follow the rig; the plant keeps its own truth.  A run whose motion
-    the plant could follow is stopped by the stroke interlock at the rig's stroke."""
+    """The service's limits, its feasibility check and its controller design follow the rig
+    file; the in-process plant keeps its own truth, and the stroke interlock trips at the
+    rig's stroke on a motion the plant could follow."""
     from controller.api import build_controller
     from controller.controllers import reference_model
     from controller.service.core import CommandError, ServiceCore
 
-    path = rig_file(tmp_path, table={"stroke_m": 0.06, "velocity_limit_m_s": 0.8, "mass_kg": 7000.0})
+    path = rig_file(tmp_path, **MISMATCH)
     base = {"loop": {"clock": "lockstep"}, "rig": {"path": str(path)},
             "recording": {"dir": str(tmp_path / "runs"), "post_trip_s": 0.2}}
     core = ServiceCore(C.parse_config(base)).start()
     try:
         assert core.limits.stroke_m == 0.06 and core.limits.velocity_limit_m_s == 0.8
         assert core.driver.plant.params.table.stroke_m == 0.25         # the plant's truth
-        # 0.6 m/s^2 at 0.5 Hz: 61 mm of displacement, beyond 90 % of the rig's stroke
-        t = np.arange(12000) / 1000.0
-        acc = (0.6 * np.sin(np.pi * t) * np.sin(np.pi * t / 12.0) ** 2).tolist()
         # nacc1 needs 98 mm of stroke: within 90 % of the plant's 0.25 m, beyond the rig's
         with pytest.raises(CommandError) as info:
             core.handle("load", {"record": "nacc1", "mass_kg": 0.0})
@@ -169,31 +189,40 @@ def test_a_rig_that_differs_from_the_plant_is_honoured(tmp_path):
     # The controller design: the rig's table mass makes the MRAC reference model.
     rig = load_rig(path)
     ctrl = build_controller("mrac+tvc", 1e-3, rig=rig)
-    heavy_am, _ = reference_model(rig, ctrl.params.mrac.reference_centring_hz,
-                                  ctrl.params.mrac.reference_centring_damping)
-    nominal_am, _ = reference_model(load_rig(), ctrl.params.mrac.reference_centring_hz,
-                                    ctrl.params.mrac.reference_centring_damping)
-    assert not np.allclose(heavy_am, nominal_am)
+    m = ctrl.params.mrac
+    heavy_am, _ = reference_model(rig, m.reference_centring_hz, m.reference_centring_damping)
+    nominal_am, _ = reference_model(load_rig(), m.reference_centring_hz, m.reference_centring_damping)
+    assert heavy_am[1, 2] == pytest.approx(nominal_am[1, 2] * 6000.0 / 7000.0)  # k_s / m_t
     assert not np.array_equal(ctrl._c, build_controller("mrac+tvc", 1e-3)._c)
-    assert np.array_equal(ctrl._c, build_controller("mrac+tvc", 1e-3,
-                                                    rig=dataclasses.replace(load_rig(path)))._c)
 
-    # The interlock at the rig's stroke, in a lockstep run of the simulated plant.
     core = ServiceCore(C.parse_config({**base, "controller": {"check_feasibility": False}})).start()
     try:
-        core.handle("load", {"desired_acc_m_s2": acc})
-        core.handle("arm")
-        n0 = core.runs_completed
-        core.handle("start")
-        result = core.wait_run_finished(n0, timeout_s=120)
-        assert result["end_reason"] in ("interlock:stroke", "interlock:velocity"), result["end_reason"]
-        trip = result["trips"][0]
-        assert trip["cause"] == "stroke"
-        # tripped near the rig's stop-within (0.06 - 0.02 m), far inside the plant's 0.25 m
-        assert abs(trip["values"]["predicted_stop_m"]) > 0.04
+        assert_stroke_interlock_at_the_rigs_stroke(core)
         assert abs(core.driver.plant.x[D_T]) < 0.06
     finally:
         core.close()
+
+
+@pytest.mark.timeout(240)
+def test_a_rig_that_differs_from_the_plant_is_honoured_over_can(tmp_path):
+    """The same mismatch in HIL: the service is the CAN master of the plant simulator in its
+    own process (which knows nothing of the rig file) and trips at the rig's stroke."""
+    from controller.service.core import ServiceCore
+    from drivers.can_transport import RemoteBusServerProcess
+    from plant_sim.hil import HilProcess
+
+    with RemoteBusServerProcess(channel="test-rig-mismatch") as srv, HilProcess(srv.url, seed=3):
+        cfg = C.parse_config({"loop": {"clock": "lockstep"}, "rig": {"path": str(rig_file(tmp_path, **MISMATCH))},
+                              "driver": {"backend": "can", "can": {"interface": "remote", "channel": srv.url,
+                                                                   "lockstep": True}},
+                              "controller": {"check_feasibility": False},
+                              "recording": {"dir": str(tmp_path / "runs"), "post_trip_s": 0.2}})
+        core = ServiceCore(cfg).start()
+        try:
+            assert core.limits.stroke_m == 0.06
+            assert_stroke_interlock_at_the_rigs_stroke(core)
+        finally:
+            core.close()
 
 
 def test_the_controller_may_not_command_beyond_the_rig(tmp_path):
