@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.study.executor import add_executor_arguments, executor_from_args
+
 
 def step_cost_us(kind: str, n: int = 50_000, rate_hz: float = 1000.0) -> dict:
     """Per-call cost of ``controller.step`` [us], on measurements replayed from a real run."""
@@ -59,8 +61,8 @@ def realtime_factor(rate_hz: float = 1000.0) -> dict:
             "realtime_simulated_s": row["duration_s"], "realtime_wall_s": row["wall_s"]}
 
 
-def campaign_wall(jobs: int, records_dir: str | None) -> dict:
-    """Wall time of the full campaign (no figures), in a fresh worker pool."""
+def campaign_wall(executor, records_dir: str | None) -> dict:
+    """Wall time of the full campaign (no figures), on a freshly started executor."""
     from controller.campaign_cli import write_outputs
     from controller.campaign import MASSES_KG, build_cases, record_scales, run_cases
     from controller.api import CONTROLLER_KINDS
@@ -69,17 +71,18 @@ def campaign_wall(jobs: int, records_dir: str | None) -> dict:
     t0 = time.perf_counter()
     scales = record_scales(PAPER_MOTIONS, 1000.0, records_dir, max(MASSES_KG))
     cases = build_cases(PAPER_MOTIONS, MASSES_KG, CONTROLLER_KINDS, scales, 1000.0, records_dir)
-    rows = run_cases(cases, jobs)
+    rows = run_cases(cases, executor=executor)
     wall = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:
         write_outputs(rows, scales, Path(tmp), wall, figures=False)
-    return {"campaign_wall_s": wall, "campaign_runs": len(rows), "campaign_jobs": jobs,
+    return {"campaign_wall_s": wall, "campaign_runs": len(rows), "campaign_jobs": executor.jobs,
+            "campaign_executor": executor.describe(),
             "campaign_simulated_s": float(sum(r["duration_s"] for r in rows))}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="JSON file to write")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="campaign workers (default: every core)")
+    add_executor_arguments(p)
     p.add_argument("--records-dir", default=None, help="ground-motion folder (default ../shared/ground_motions)")
     p.add_argument("--steps", type=int, default=50_000, help="controller steps timed per controller (default 50000)")
     p.add_argument("--skip-campaign", action="store_true", help="do not time the full campaign")
@@ -88,6 +91,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from controller.api import CONTROLLER_KINDS
 
+    executor = executor_from_args(args)
     out: dict = {"machine": {"cpus": os.cpu_count()}}
     print("timing controller.step ...", flush=True)
     out["step_us_p50"] = {}
@@ -101,8 +105,8 @@ def run(args: argparse.Namespace) -> int:
     out.update(realtime_factor())
     print(f"  real-time factor {out['realtime_factor']:.1f} ({out['realtime_case']})", flush=True)
     if not args.skip_campaign:
-        print(f"timing the full campaign on {args.jobs} workers ...", flush=True)
-        out.update(campaign_wall(args.jobs, args.records_dir))
+        print(f"timing the full campaign on {executor.describe()} ...", flush=True)
+        out.update(campaign_wall(executor, args.records_dir))
         print(f"  campaign_wall_s {out['campaign_wall_s']:.1f} s (target <= 60 s)", flush=True)
     out["targets"] = {"campaign_wall_s_max": 60.0, "mrac_tvc_step_us_p99_max": 20.0}
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -2,7 +2,7 @@
 
 Each case runs the controller object built by :func:`controller.api.build_controller` against
 :class:`drivers.sim.InProcessDriver` through :func:`controller.runner.run_case`, the same
-cycle the lockstep service runs.  Cases are independent and spread over a process pool.
+cycle the lockstep service runs.  Cases are independent and run on the study executor.
 
 Case conventions (the same for every controller, so comparisons are fair):
 
@@ -16,12 +16,10 @@ Case conventions (the same for every controller, so comparisons are fair):
 
 from __future__ import annotations
 
-import os
 import time
 import zlib
 from dataclasses import dataclass
 from functools import lru_cache
-from multiprocessing import get_context
 from typing import Callable, Iterable
 
 import numpy as np
@@ -145,25 +143,13 @@ def build_cases(records: Iterable[str], masses: Iterable[float], controllers: It
 
 
 def run_cases(cases: list[Case], jobs: int | None = None,
-              progress: Callable[[int, int, dict], None] | None = None) -> list[dict]:
-    """Run cases over a process pool (``jobs`` workers, default every core), in case order."""
-    jobs = jobs or os.cpu_count() or 1
-    rows: list[dict | None] = [None] * len(cases)
-    if jobs == 1:
-        for i, c in enumerate(cases):
-            rows[i] = run_one(c)
-            if progress:
-                progress(i + 1, len(cases), rows[i])
-        return rows  # type: ignore[return-value]
-    # fork shares the compiled kernels' cache state and the imported modules.
-    with get_context("fork").Pool(jobs) as pool:
-        for n, (i, row) in enumerate(pool.imap_unordered(_indexed, list(enumerate(cases))), 1):
-            rows[i] = row
-            if progress:
-                progress(n, len(cases), row)
-    return rows  # type: ignore[return-value]
-
-
-def _indexed(item: tuple[int, Case]) -> tuple[int, dict]:
-    i, case = item
-    return i, run_one(case)
+              progress: Callable[[int, int, dict], None] | None = None, executor=None) -> list[dict]:
+    """Run cases on the study executor (controller.study.executor; default: a local Dask
+    cluster of ``jobs`` workers, else a process pool), in case order.  A case that fails is
+    reported by the executor and left out; the others' rows are kept."""
+    from controller.study.executor import Executor
+    run = (executor or Executor(jobs=jobs)).map(
+        run_one, cases, labels=[f"{c.record}/{c.mass_kg:.0f} kg/{c.controller}" for c in cases],
+        progress=(lambda n, total, i, row: progress(n, total, row) if isinstance(row, dict) else None)
+        if progress else None)
+    return run.succeeded

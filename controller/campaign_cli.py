@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
@@ -12,6 +11,7 @@ import numpy as np
 
 from controller import paper_results as paper
 from controller.campaign import MASSES_KG, Case, build_cases, record_scales, run_cases, run_one
+from controller.study.executor import add_executor_arguments, executor_from_args
 
 DT_CONTROL_S = 1e-3
 
@@ -107,7 +107,7 @@ def _add_campaign(p: argparse.ArgumentParser) -> None:
     p.add_argument("--records-dir", default=None,
                    help="folder of the real records (default ../shared/ground_motions or $SHAKETABLE_RECORDS_DIR)")
     p.add_argument("--out", type=Path, required=True, help="output folder for summary.json, tables.md and figures")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: every core)")
+    add_executor_arguments(p)
     p.add_argument("--records", default=None, help="comma-separated subset of motions (default: all ten)")
     p.add_argument("--masses", default=None, help="comma-separated subset of masses in kg (default: 0,600,2500,7500,10000)")
     p.add_argument("--controllers", default=None, help="comma-separated subset of controllers (default: all four)")
@@ -135,6 +135,9 @@ def _parse_list(text: str | None, default, option: str, cast=str, allowed=None):
         items = tuple(cast(x.strip()) for x in text.split(",") if x.strip())
     except ValueError:
         raise ValueError(f"{option}: cannot read {text!r} as a comma-separated list") from None
+    if not items:
+        # An empty selection would run nothing and overwrite earlier results with "0 runs".
+        raise ValueError(f"{option}: empty selection; name at least one")
     if allowed is not None:
         bad = [x for x in items if x not in allowed]
         if bad:
@@ -150,9 +153,10 @@ def _campaign(args: argparse.Namespace) -> int:
         raise ValueError("--masses: a specimen mass must be >= 0 kg")
     _ensure_out_dir(args.out)
     kinds = _parse_list(args.controllers, _controllers(), "--controllers", allowed=_controllers())
+    executor = executor_from_args(args)
     t0 = time.perf_counter()
     print(f"campaign: {len(records)} motions x {len(masses)} masses x {len(kinds)} controllers "
-          f"= {len(records) * len(masses) * len(kinds)} runs on {args.jobs} workers", flush=True)
+          f"= {len(records) * len(masses) * len(kinds)} runs on {executor.describe()}", flush=True)
     scales = record_scales(records, args.rate_hz, args.records_dir, max(masses))
     for rec, s in scales.items():
         if s < 1.0:
@@ -163,10 +167,15 @@ def _campaign(args: argparse.Namespace) -> int:
         print(f"  [{n:3d}/{total}] {row['record']:<10s} {row['mass_kg']:6.0f} kg {row['controller']:<9s} "
               f"NRMS {row['nrms_time_pct']:6.2f} %  ({row['wall_s']:.1f} s)", flush=True)
 
-    rows = run_cases(cases, args.jobs, progress)
+    rows = run_cases(cases, progress=progress, executor=executor)
     wall = time.perf_counter() - t0
+    if not rows:
+        raise ValueError(f"every one of the {len(cases)} runs failed (causes above); {args.out} left as it was")
     write_outputs(rows, scales, args.out, wall, figures=not args.no_figures, rate_hz=args.rate_hz)
     print(f"campaign done in {wall:.1f} s; wrote {args.out}/summary.json, {args.out}/tables.md")
+    if len(rows) < len(cases):
+        print(f"campaign: {len(cases) - len(rows)} of {len(cases)} runs failed (causes above)", flush=True)
+        return 1
     return 0
 
 

@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tune": ("controller.tuning", "tune MRAC and TVC gains on the bare table with NAcc1 (differential evolution)"),
     "simulate": ("controller.campaign_cli", "run one record x mass x controller case offline"),
     "campaign": ("controller.campaign_cli", "run the paper's campaign: 10 motions x 5 masses x 4 controllers"),
+    "sweep": ("controller.study.sweep", "robustness and comparison studies over plants, motions and controllers"),
     "report": ("controller.report", "metrics and figures from a run recording (HDF5)"),
     "serve": ("controller.service.main", "run the real-time controller service"),
     "ctl": ("controller.service.ctl", "operator console: talk to a running service over ZeroMQ"),
@@ -29,6 +30,7 @@ BENCH: dict[str, tuple[str, str]] = {
     "sim": ("controller.bench", "campaign wall time, real-time factor and controller step cost"),
     "loop": ("controller.service.bench", "fixed-rate loop timing beside cyclictest"),
     "can": ("drivers.bench", "CAN exchange cost, HIL lockstep throughput, real-time mode"),
+    "study": ("controller.study.bench", "study cases per second: local Dask cluster against the process pool"),
 }
 
 
@@ -62,7 +64,7 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     sub.required = True
     chosen = _first_word(argv)
     _add_table(sub, COMMANDS, chosen)
-    bench = sub.add_parser("bench", help="benchmarks (not tests): sim, loop, can",
+    bench = sub.add_parser("bench", help="benchmarks (not tests): sim, loop, can, study",
                            description="Benchmarks; each writes a JSON file.")
     bsub = bench.add_subparsers(dest="bench", metavar="WHAT")
     bsub.required = True

@@ -14,14 +14,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
+import functools
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from controller.params import TUNED_PATH, ControllerParams, MRACGains, TVCGains, load_controller_params
+from controller.study.executor import Executor, add_executor_arguments, executor_from_args
 
 #: Search spaces: name, lower, upper, and whether the search runs on log10 of the value.
 MRAC_SPACE = (
@@ -76,29 +76,28 @@ def _with_candidate(params: ControllerParams, which: str, values: dict[str, floa
     return dataclasses.replace(params, tvc_tuned=dataclasses.replace(params.tvc_tuned, **values))
 
 
-# Worker-process state: the prepared motion and the base parameters are loaded once per worker.
-_WORKER: dict = {}
-
-
-def _init_worker(records_dir: str | None, rate_hz: float) -> None:
+@functools.lru_cache(maxsize=4)
+def _worker_state(records_dir: str | None, rate_hz: float) -> dict:
+    """The prepared motion and the base parameters, loaded once per worker process."""
     from controller.motion import prepare, resolve
     motion = prepare(resolve(TUNE_CASE["record"], records_dir), rate_hz)
-    _WORKER.update(desired=motion.acc_m_s2, rate_hz=rate_hz, params=load_controller_params())
+    return {"desired": motion.acc_m_s2, "rate_hz": rate_hz, "params": load_controller_params()}
 
 
-def evaluate(which: str, x: np.ndarray) -> float:
+def evaluate(which: str, x: np.ndarray, records_dir: str | None = None, rate_hz: float = 1000.0) -> float:
     """Objective: time-domain NRMS [%] of the candidate on the bare table with NAcc1."""
     from controller.api import build_controller
     from controller.metrics import nrms_time_pct
     from controller.runner import run_case
     from drivers.sim import InProcessDriver
 
-    space = space_for(which, _WORKER["params"])
-    params = _with_candidate(_WORKER["params"], which, decode(space, x))
+    state = _worker_state(records_dir, rate_hz)
+    space = space_for(which, state["params"])
+    params = _with_candidate(state["params"], which, decode(space, x))
     kind = "mrac+tvc" if which == "mrac" else "tvc-tuned"
-    ctrl = build_controller(kind, 1.0 / _WORKER["rate_hz"], params=params)
-    ctrl.load(_WORKER["desired"])
-    drv = InProcessDriver(_WORKER["rate_hz"], TUNE_CASE["mass_kg"], seed=tune_seed())
+    ctrl = build_controller(kind, 1.0 / rate_hz, params=params)
+    ctrl.load(state["desired"])
+    drv = InProcessDriver(rate_hz, TUNE_CASE["mass_kg"], seed=tune_seed())
     res = run_case(ctrl, drv, record_signals=False)
     stroke = drv.params.table.stroke_m
     if not np.all(np.isfinite(res.acc_m_s2)) or np.max(np.abs(res.disp_m)) >= 0.98 * stroke:
@@ -112,16 +111,25 @@ def tune_seed() -> int:
 
 
 class _Objective:
-    """Picklable objective for the process pool."""
+    """Picklable objective for the study executor's workers."""
 
-    def __init__(self, which: str):
-        self.which = which
+    def __init__(self, which: str, records_dir: str | None, rate_hz: float):
+        self.which, self.records_dir, self.rate_hz = which, records_dir, rate_hz
 
     def __call__(self, x):
-        return evaluate(self.which, np.asarray(x))
+        return evaluate(self.which, np.asarray(x), self.records_dir, self.rate_hz)
 
 
-def tune_one(which: str, budget: int, seed: int, jobs: int, records_dir: str | None,
+def executor_map(executor: Executor, penalty: float = PENALTY_PCT):
+    """A ``workers=`` map for differential evolution on the study executor: one case per
+    candidate, and a candidate whose evaluation failed scores ``penalty``."""
+    def map_(func, population):
+        run = executor.map(func, list(population))
+        return [penalty if r is None else r for r in run.results]
+    return map_
+
+
+def tune_one(which: str, budget: int, seed: int, executor: Executor | int, records_dir: str | None,
              rate_hz: float, log=print) -> tuple[dict[str, float], float, int]:
     """Differential evolution with ``budget`` objective evaluations; returns (values, NRMS, evals)."""
     from scipy.optimize import differential_evolution
@@ -140,12 +148,13 @@ def tune_one(which: str, budget: int, seed: int, jobs: int, records_dir: str | N
         log(f"  {which}: generation {gen[0]}/{maxiter}, {time.perf_counter() - t0:.0f} s elapsed")
         return False
 
-    with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker,
-                             initargs=(records_dir, rate_hz)) as pool:
+    if isinstance(executor, int):
+        executor = Executor(jobs=executor)
+    with executor:
         result = differential_evolution(
-            _Objective(which), bounds, maxiter=maxiter, popsize=popsize, seed=seed, tol=0.0,
-            mutation=(0.5, 1.0), recombination=0.7, polish=False, init="latinhypercube",
-            updating="deferred", workers=pool.map, callback=progress)
+            _Objective(which, records_dir, rate_hz), bounds, maxiter=maxiter, popsize=popsize, seed=seed,
+            tol=0.0, mutation=(0.5, 1.0), recombination=0.7, polish=False, init="latinhypercube",
+            updating="deferred", workers=executor_map(executor), callback=progress)
     return decode(space, result.x), float(result.fun), int(result.nfev)
 
 
@@ -170,8 +179,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--budget", type=int, default=400,
                    help="objective evaluations for EACH of the two tunings (default 400)")
     p.add_argument("--seed", type=int, default=2018, help="optimiser seed (default 2018)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
-                   help="worker processes (default: every core)")
+    add_executor_arguments(p)
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate (default 1000)")
     p.add_argument("--records-dir", default=None,
                    help="ground-motion folder (not needed: NAcc1 is synthetic)")
@@ -191,12 +199,13 @@ def run(args: argparse.Namespace) -> int:
             "when": time.strftime("%Y-%m-%d"),
             "nrms_tvc": current.tuning.nrms_tvc_tuned_pct if current.tuning else 0.0,
             "nrms_mrac": current.tuning.nrms_mrac_tvc_pct if current.tuning else 0.0}
+    executor = executor_from_args(args)
     for which in ("tvc", "mrac"):
         if args.only and args.only != which:
             continue
         print(f"tuning {'tvc-tuned' if which == 'tvc' else 'mrac (inside mrac+tvc)'} on the bare table "
-              f"with NAcc1: budget {args.budget} evaluations, {args.jobs} workers", flush=True)
-        values, nrms, nfev = tune_one(which, args.budget, args.seed, args.jobs, args.records_dir,
+              f"with NAcc1: budget {args.budget} evaluations, {executor.describe()}", flush=True)
+        values, nrms, nfev = tune_one(which, args.budget, args.seed, executor, args.records_dir,
                                       args.rate_hz, log=lambda m: print(m, flush=True))
         print(f"  best NRMS {nrms:.3f} % after {nfev} evaluations: "
               + ", ".join(f"{k}={v:.4g}" for k, v in values.items()), flush=True)
