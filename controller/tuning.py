@@ -130,8 +130,12 @@ def executor_map(executor: Executor, penalty: float = PENALTY_PCT):
 
 
 def tune_one(which: str, budget: int, seed: int, executor: Executor | int, records_dir: str | None,
-             rate_hz: float, log=print) -> tuple[dict[str, float], float, int]:
-    """Differential evolution with ``budget`` objective evaluations; returns (values, NRMS, evals)."""
+             rate_hz: float, log=print, objective=None, workers=None) -> tuple[dict[str, float], float, int]:
+    """Differential evolution with ``budget`` objective evaluations; returns (values, NRMS, evals).
+
+    ``objective`` and ``workers`` (a map over a population) replace the paper-protocol
+    objective and its executor map; robust tuning (controller.study.robust) uses them.
+    """
     from scipy.optimize import differential_evolution
 
     space = space_for(which, load_controller_params())
@@ -152,9 +156,9 @@ def tune_one(which: str, budget: int, seed: int, executor: Executor | int, recor
         executor = Executor(jobs=executor)
     with executor:
         result = differential_evolution(
-            _Objective(which, records_dir, rate_hz), bounds, maxiter=maxiter, popsize=popsize, seed=seed,
-            tol=0.0, mutation=(0.5, 1.0), recombination=0.7, polish=False, init="latinhypercube",
-            updating="deferred", workers=executor_map(executor), callback=progress)
+            objective or _Objective(which, records_dir, rate_hz), bounds, maxiter=maxiter, popsize=popsize,
+            seed=seed, tol=0.0, mutation=(0.5, 1.0), recombination=0.7, polish=False, init="latinhypercube",
+            updating="deferred", workers=workers or executor_map(executor), callback=progress)
     return decode(space, result.x), float(result.fun), int(result.nfev)
 
 
@@ -162,9 +166,13 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
-def write_tuned(path: Path, tvc: dict[str, float], mrac: dict[str, float], meta: dict) -> None:
-    lines = ["# Written by `shaketable tune` (controller/tuning.py).  Tuned once on the bare table",
-             "# with NAcc1 (time-domain NRMS), then used unchanged for every record and mass.",
+PAPER_PROTOCOL_HEADER = ("# Written by `shaketable tune` (controller/tuning.py).  Tuned once on the bare table",
+                         "# with NAcc1 (time-domain NRMS), then used unchanged for every record and mass.")
+
+
+def write_tuned(path: Path, tvc: dict[str, float], mrac: dict[str, float], meta: dict,
+                header: tuple[str, ...] = PAPER_PROTOCOL_HEADER) -> None:
+    lines = [*header,
              f"# {meta['when']}: differential evolution, budget {meta['budget']} evaluations each,",
              f"# seed {meta['seed']}, {meta['rate_hz']:.0f} Hz.", "", "[tvc_tuned]"]
     lines += [f"{k} = {_fmt(v)}" for k, v in tvc.items()]
@@ -185,13 +193,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ground-motion folder (not needed: NAcc1 is synthetic)")
     p.add_argument("--only", choices=("mrac", "tvc"), default=None,
                    help="tune only one of the two (the other keeps its current values)")
-    p.add_argument("--out", type=Path, default=TUNED_PATH,
-                   help=f"parameter file to write (default {TUNED_PATH})")
+    p.add_argument("--out", type=Path, default=None,
+                   help=f"parameter file to write (default {TUNED_PATH}; with --robust, tuned_robust.toml beside it)")
+    p.add_argument("--robust", action="store_true",
+                   help="robust mode: minimise a statistic of NRMS over a family of plants and training motions "
+                        "(controller/study/robust.py); writes a separate file")
+    p.add_argument("--family", type=Path, default=None,
+                   help="with --robust: the family, a study file (default deploy/studies/robust_tune.toml)")
+    p.add_argument("--statistic", default="q90",
+                   help="with --robust: mean, or a quantile qNN such as q90 (default q90)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.budget < 20:
         raise ValueError("--budget must be at least 20 evaluations")
+    if args.robust:
+        from controller.study import robust
+        return robust.run(args)
+    if args.family is not None:
+        raise ValueError("--family needs --robust")
+    args.out = args.out or TUNED_PATH
     current = load_controller_params()
     tvc = {f.name: getattr(current.tvc_tuned, f.name) for f in dataclasses.fields(TVCGains)}
     mrac = {f.name: getattr(current.mrac_gains, f.name) for f in dataclasses.fields(MRACGains)}

@@ -56,13 +56,14 @@ def worst_cases(rows: list[dict], study, path: Path, n: int = WORST_N) -> Path:
     metric = study.primary
     worst = sorted(_ok(rows, metric), key=lambda r: r[metric], reverse=True)[:n]
     fig, ax = plt.subplots(figsize=(11, 0.42 * len(worst) + 1.2))
-    labels = []
-    for r in worst:
-        plant = ", ".join(f"{p.key.split('.')[-1]}={r[p.key]:.3g}" for p in study.parameters)
-        labels.append(f"#{int(r['case'])} {r['controller']}/{r['method']}, {r['motion']}" + (f": {plant}" if plant else ""))
     y = np.arange(len(worst))[::-1]
-    ax.barh(y, [r[metric] for r in worst], color=[COLORS.get(r["controller"], "0.5") for r in worst])
-    ax.set_yticks(y, labels, fontsize=7)
+    vals = [r[metric] for r in worst]
+    ax.barh(y, vals, color=[COLORS.get(r["controller"], "0.5") for r in worst])
+    ax.set_yticks(y, [f"#{int(r['case'])} {r['controller']}/{r['method']}, {r['motion']}" for r in worst], fontsize=7)
+    for yi, r in zip(y, worst):  # the plant of each case, written beside its bar
+        plant = ", ".join(f"{p.key.split('.')[-1]}={r[p.key]:.3g}" for p in study.parameters)
+        ax.text(r[metric], yi, f"  {r[metric]:.3g}  {plant}", va="center", fontsize=7)
+    ax.set_xlim(0, 2.2 * max(vals))
     ax.set_xlabel(metric)
     ax.set_title(f"{study.name}: the {len(worst)} worst cases")
     ax.grid(axis="x", alpha=0.3)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -37,21 +38,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_cases(study, limit: int | None, records_dir: str | None, tuned: Path | None, log=print):
-    """The study's cases (the first ``limit``), with motion scales fixed as the campaign fixes them."""
+    """The study's cases (the first ``limit``), with motion scales fixed as the campaign fixes
+    them; only the motions those cases use are read, so --limit needs no other record."""
     from controller.study.cases import auto_scale, prepared_motion
 
+    cases = study.cases({m.name: 1.0 for m in study.motions}, records_dir, str(tuned) if tuned else None)
+    cases = cases[:limit] if limit is not None else cases
     scales = {}
     for m in study.motions:
+        if not any(c.motion == m for c in cases):
+            continue
         if study.scale is not None:
-            prepared_motion(m, study.scale, study.rate_hz, records_dir)  # unreadable motions fail here
+            prepared_motion(m, study.scale, study.rate_hz, records_dir)  # an unreadable motion fails here
             scales[m.name] = study.scale
         else:
             scales[m.name] = auto_scale(m, study.rate_hz, records_dir, study.heaviest_mass_kg())
             if scales[m.name] < 1.0:
                 log(f"  {m.name}: infeasible at full scale for {study.heaviest_mass_kg():.0f} kg; "
                     f"runs at scale {scales[m.name]:g}")
-    cases = study.cases(scales, records_dir, str(tuned) if tuned else None)
-    return cases[:limit] if limit is not None else cases
+    return [dataclasses.replace(c, scale=scales[c.motion.name]) for c in cases]
 
 
 def run_study(study, cases, executor, log=print):
