@@ -119,13 +119,7 @@ def plant_for(values: dict[str, float]):
 
 def setup_for(case: StudyCase) -> CaseSetup:
     from controller.params import load_controller_params
-    values = dict(case.plant)
-    for key in ("specimen.mass_kg", "specimen.damage_pct", "sensors.noise_scale"):
-        if values.get(key, 0.0) < 0:
-            raise ValueError(f"{key} must be >= 0, got {values[key]:g}")
-    plant, mass_kg, damage_pct = plant_for(values)
-    if damage_pct >= 100.0:
-        raise ValueError(f"specimen.damage_pct must be below 100, got {damage_pct:g}")
+    plant, mass_kg, damage_pct = plant_for(dict(case.plant))  # values checked by the study file's parser
     return CaseSetup(case, plant, mass_kg, damage_pct,
                      prepared_motion(case.motion, case.scale, case.rate_hz, case.records_dir).acc_m_s2,
                      load_controller_params(tuned_path=case.tuned_path), 1.0 / case.rate_hz)

@@ -195,7 +195,30 @@ def _plant_keys() -> set[str]:
         | set(STUDY_KEYS)
 
 
+#: Bounds of the study quantities: (lowest, highest, highest included).
+_BOUNDS = {"specimen.mass_kg": (0.0, math.inf, False), "specimen.damage_pct": (0.0, 100.0, False),
+           "sensors.noise_scale": (0.0, math.inf, False)}
+
+
+def _check_bounds(origin: str, where: str, key: str, values) -> None:
+    """Every value a parameter can take is one the plant accepts (plant_sim.params rules)."""
+    from plant_sim.params import _MAY_BE_ZERO
+    field = key.split(".")[1]
+    lo, hi, _ = _BOUNDS.get(key, (0.0, math.inf, False))
+    zero_ok = key in _BOUNDS or field in _MAY_BE_ZERO
+    for v in values:
+        if v < lo or (v == 0 and not zero_ok) or v >= hi:
+            rule = f"in [{lo:g}, {hi:g})" if hi < math.inf else (">= 0" if zero_ok else "> 0")
+            _fail(origin, where, f"every value must be {rule}, got {v:g}")
+
+
 def _parameter(origin: str, key: str, v: Any, design: str) -> Parameter:
+    p = _parse_parameter(origin, key, v, design)
+    _check_bounds(origin, f"plant.{key}", key, p.values if p.low is None else (p.low, p.high))
+    return p
+
+
+def _parse_parameter(origin: str, key: str, v: Any, design: str) -> Parameter:
     where = f"plant.{key}"
     if not isinstance(v, dict):
         _fail(origin, where, "must be a table such as { range = [low, high] } or { values = [...] }")
