@@ -82,6 +82,7 @@ def _one_line_error(argv, capsys, word):
     ["tune", "--robust", "--budget", "20", "--only", "tvc"],
     ["sweep", "--spec", "deploy/studies/robustness.toml", "--limit", "1"],
     ["bench", "sim", "--skip-campaign", "--steps", "10"],
+    ["bench", "study", "--cases", "1"],
 ])
 def test_jobs_below_one_refused_everywhere(command, jobs, tmp_path, capsys, monkeypatch):
     from conftest import REPO_ROOT

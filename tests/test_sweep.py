@@ -201,3 +201,9 @@ def test_example_study_with_limit_writes_table_and_figures(tmp_path):
     assert med == float(np.median([r["nrms_time_pct"] for r in rows if r["controller"] == "mrac+tvc"]))
     for name in FIGURES:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("path", sorted((REPO_ROOT / "deploy" / "studies").glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_studies_load(path):
+    study = load_study(path)
+    assert study.motions and study.controllers and study.metrics
