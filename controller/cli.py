@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("controller.report", "metrics and figures from a run recording (HDF5)"),
     "serve": ("controller.service.main", "run the real-time controller service"),
     "ctl": ("controller.service.ctl", "operator console: talk to a running service over ZeroMQ"),
+    "console": ("controller.console.cli", "operator console in the browser: live view, controls, run history"),
     "plant-sim": ("plant_sim.hil", "run the hardware-in-the-loop plant simulator on a CAN transport"),
     "demo": ("controller.demo", "one-command HIL demo: simulator + service + operator, then a report"),
 }
@@ -29,6 +30,7 @@ BENCH: dict[str, tuple[str, str]] = {
     "sim": ("controller.bench", "campaign wall time, real-time factor and controller step cost"),
     "loop": ("controller.service.bench", "fixed-rate loop timing beside cyclictest"),
     "can": ("drivers.bench", "CAN exchange cost, HIL lockstep throughput, real-time mode"),
+    "console": ("controller.console.bench", "browser console latency from telemetry to screen"),
 }
 
 
@@ -80,7 +82,8 @@ def _user_error_types() -> tuple[type[BaseException], ...]:
                        ("controller.service.config", ("ConfigError",)),
                        ("drivers.base", ("DriverError",)),
                        ("controller.report", ("ReportError",)),
-                       ("controller.service.recorder", ("RecordingError",))):
+                       ("controller.service.recorder", ("RecordingError",)),
+                       ("controller.console.cli", ("ConsoleConfigError",))):
         try:
             m = importlib.import_module(mod)
         except Exception:  # a module still missing or failing to import must not hide the error

@@ -467,7 +467,36 @@ class ServiceCore:
                           "n_samples": run.controller.n_samples, "rows": run.rows,
                           "recording": str(run.recording.path) if run.recording else None,
                           "progress": run.controller.k / max(1, run.controller.n_samples)}
+        out.update(self._console_status(out["driver"]))
         return out
+
+    def _console_status(self, health: Mapping[str, Any]) -> dict[str, Any]:
+        """What a live operator display needs beside the snapshot: the valve mode, the
+        hydraulics, every limit with its value (a load may change them, so they are read here,
+        not from the config), the table's ratings that the feasibility check uses, and where
+        the records, the recordings and the plant parameters are on this host."""
+        from pathlib import Path
+
+        lim = self.limits
+        t = self.plant_params.table
+        return {
+            "valve_mode": health.get("mode"),
+            "hydraulics": {"on": health.get("hydraulics"), "off_output": self.loop.hydraulics_off},
+            "limits": {"stroke_m": lim.stroke_m, "stop_within_m": lim.stop_within_m,
+                       "velocity_limit_m_s": lim.velocity_limit_m_s,
+                       "accel_limit_m_s2": lim.accel_limit_m_s2,
+                       "force_limit_n": lim.force_limit_n, "piston_area_m2": lim.piston_area_m2,
+                       "command_limit_v": lim.valve_saturation_v / self.config.safety.valve_saturation_frac,
+                       "valve_saturation_v": lim.valve_saturation_v,
+                       "tracking_rms_m_s2": lim.tracking_rms_m_s2,
+                       "max_consecutive_overruns": self.config.loop.max_consecutive_overruns},
+            "ratings": {"stroke_m": t.stroke_m, "velocity_limit_m_s": t.velocity_limit_m_s,
+                        "force_limit_n": t.force_limit_n},
+            "paths": {"records_dir": self.config.controller.records_dir,
+                      "recording_dir": str(Path(self.config.recording.dir).resolve()),
+                      "plant_params_path": self.config.plant.params_path,
+                      "check_feasibility": self.config.controller.check_feasibility},
+        }
 
     # -- preparation (operator thread) -------------------------------------------------------------
     def _load_controller_params(self) -> Any:
