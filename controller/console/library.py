@@ -184,8 +184,8 @@ def run_report(recording_dir: str | Path, name: str, out_dir: Path) -> dict[str,
             return data
     try:
         metrics = write_report(path, folder)
-    except ReportError as exc:
-        raise LibraryError(str(exc)) from None
+    except (ReportError, ValueError) as exc:   # e.g. a run too short for the metrics' windows
+        raise LibraryError(f"{name}: no report: {exc}") from None
     info = _attrs(path)
     data = {"name": name, "stamp": stamp, **info,
             "metrics": {k: (v if not isinstance(v, float) or np.isfinite(v) else None)

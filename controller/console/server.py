@@ -133,7 +133,7 @@ class Console:
             q.put_nowait(text)
 
     async def _ws(self, request: web.Request) -> web.WebSocketResponse:
-        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=1 << 16)
+        ws = web.WebSocketResponse(max_msg_size=1 << 16)
         await ws.prepare(request)
         q: asyncio.Queue = asyncio.Queue(_WS_QUEUE)
         q.put_nowait(json.dumps({"kind": "hello", "link": self.bridge.link,

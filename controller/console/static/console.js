@@ -20,8 +20,9 @@ window.consoleStats = {latency_ms: [], bridge_ms: [], frames: 0, samples: 0};
 window.consolePages = window.consolePages || [];   // extension pages (server.EXTENSIONS)
 
 // ---- formatting ------------------------------------------------------------------------
-const fx = (v, digits, width) => (v === null || v === undefined || !isFinite(v)) ? "–".padStart(width || 0)
-  : (v >= 0 ? "+" : "−") + Math.abs(v).toFixed(digits).padStart((width || 0) - 1, "0");
+// Fixed width, explicit sign, padded with spaces: digits stay in their columns as values change.
+const fx = (v, digits, width) => ((v === null || v === undefined || !isFinite(v)) ? "–"
+  : (v >= 0 ? "+" : "−") + Math.abs(v).toFixed(digits)).padStart(width || 0);
 const fmt = (v, digits) => (v === null || v === undefined || !isFinite(v)) ? "–" : Number(v).toFixed(digits);
 
 function say(text, ok) {
@@ -31,12 +32,21 @@ function say(text, ok) {
 }
 
 // ---- plots -------------------------------------------------------------------------------
+// Scales never collapse to zero width (one sample, or a constant signal), which would leave
+// the axis without ticks; the live x axis is a fixed window ending at the newest sample.
+function ySafe(u, min, max) {
+  if (min === null || max === null || !isFinite(min) || !isFinite(max)) return [-1, 1];
+  const span = max - min, pad = span > 1e-9 * Math.max(1, Math.abs(max)) ? 0.08 * span : Math.max(1e-3, 0.1 * Math.abs(max));
+  return [min - pad, max + pad];
+}
+const xWindow = (u, min, max) => (max === null || !isFinite(max)) ? [0, WINDOW_S] : [max - WINDOW_S, max];
+
 function plot(el, title, yLabel, series, extra) {
   const opts = Object.assign({
-    title, width: el.clientWidth || 800, height: 170,
-    scales: {x: {time: false}},
+    title, width: el.clientWidth || 800, height: 160,
+    scales: {x: {time: false, range: xWindow}, y: {range: ySafe}},
     legend: {live: false},
-    axes: [{label: "time [s]"}, {label: yLabel, size: 60}],
+    axes: [{label: "time [s]"}, {label: yLabel, size: 70}],
     series: [{label: "time [s]"}].concat(series),
   }, extra || {});
   return new uPlot(opts, [[]].concat(series.map(() => [])), el);
@@ -102,11 +112,17 @@ function draw() {
   const fill = (v) => new Array(n).fill(v === undefined ? null : v);
   const strokeMm = lim.stroke_m ? 1000 * lim.stroke_m : undefined;
   const cmd = lim.command_limit_v, fkN = lim.force_limit_n ? lim.force_limit_n / 1000 : undefined;
-  charts.acc.setData([t, live.accDes, live.accMeas]);
-  charts.disp.setData([t, live.dispMm, fill(strokeMm), fill(strokeMm === undefined ? undefined : -strokeMm)]);
-  charts.valve.setData([t, live.valve, fill(cmd), fill(cmd === undefined ? undefined : -cmd)]);
-  charts.force.setData([t, live.forceKn, fill(fkN), fill(fkN === undefined ? undefined : -fkN)]);
-  charts.gains.setData([t, live.gKpD, live.gKpV, live.gKu]);
+  const data = {
+    acc: [t, live.accDes, live.accMeas],
+    disp: [t, live.dispMm, fill(strokeMm), fill(strokeMm === undefined ? undefined : -strokeMm)],
+    valve: [t, live.valve, fill(cmd), fill(cmd === undefined ? undefined : -cmd)],
+    force: [t, live.forceKn, fill(fkN), fill(fkN === undefined ? undefined : -fkN)],
+    gains: [t, live.gKpD, live.gKpV, live.gKu],
+  };
+  for (const [name, d] of Object.entries(data)) {
+    try { charts[name].setData(d); }
+    catch (err) { console.error(`plot ${name}: ${err.message} (n=${n}, t0=${t[0]}, t1=${t[n - 1]})`); }
+  }
   $("plots").dataset.points = String(n);
   $("plots").dataset.lastT = n ? String(t[n - 1]) : "";
 }
@@ -322,8 +338,8 @@ async function preview() {
   // Displacement is sampled like acceleration only when both have the same length: keep them apart.
   previewChart = new uPlot({
     title: `Prepared motion: ${p.record} × ${p.scale} (${p.duration_s.toFixed(1)} s at ${p.rate_hz} Hz)`,
-    width: el.clientWidth || 900, height: 260, scales: {x: {time: false}, mm: {}},
-    axes: [{label: "time [s]"}, {label: "acceleration [g]", size: 60}, {label: "displacement [mm]", side: 1, scale: "mm", grid: {show: false}, size: 60}],
+    width: el.clientWidth || 900, height: 260, scales: {x: {time: false}, y: {range: ySafe}, mm: {range: ySafe}},
+    axes: [{label: "time [s]"}, {label: "acceleration [g]", size: 70}, {label: "displacement [mm]", side: 1, scale: "mm", grid: {show: false}, size: 70}],
     series: [{label: "time [s]"}, {label: "desired acceleration", stroke: "#1f77b4"},
              {label: "table displacement", stroke: "#2a9d8f", scale: "mm"},
              Object.assign(limitSeries("±stroke rating"), {scale: "mm"})],
@@ -389,8 +405,9 @@ async function plotChannel(name, channel) {
   const el = $("plot-channel");
   if (channelChart) channelChart.destroy();
   channelChart = new uPlot({
-    title: `${channel}: ${c.description}`, width: el.clientWidth || 800, height: 220, scales: {x: {time: false}},
-    axes: [{label: "time since the start of the recording [s]"}, {label: `${channel} [${c.unit}]`, size: 70}],
+    title: `${c.description} (${channel})`, width: el.clientWidth || 800, height: 240,
+    scales: {x: {time: false}, y: {range: ySafe}},
+    axes: [{label: "time since the start of the recording [s]"}, {label: `[${c.unit}]`, size: 70}],
     series: [{label: "time [s]"}, {label: channel, stroke: "#1f77b4"}],
   }, [c.t_s, c.y], el);
   el.dataset.channel = channel;
