@@ -4,7 +4,7 @@ One command, no arguments needed.  It starts three processes, each in a process 
 own, with its output in a log file of the run folder (default ``./demo-out/<timestamp>/``)::
 
     shaketable demo                      the operator (this process)
-     |- python -m drivers.can_transport serve     loopback CAN bus on ws://127.0.0.1:PORT/
+     |- python -m drivers.unix_can serve          loopback CAN bus (unixcan hub, Unix sockets)
      |- shaketable plant-sim --config plant-sim.toml   the rig's CANopen nodes around the plant
      '- shaketable serve --config service.toml         the controller service, CAN master
 
@@ -19,13 +19,13 @@ Lockstep (the default) is deterministic: the plant moves one period per SYNC, as
 transport allows.  ``--realtime`` runs the plant on the simulator's clock and the service on
 its timer, as on a control PC.
 
-Every socket is on 127.0.0.1 with an OS-chosen port (the CAN server binds port 0, the service
-binds ``tcp://127.0.0.1:*`` and names its endpoints in its ``service_ready`` log line), so two
+The CAN bus is a Unix-domain socket named after this process (no IP at all); the service
+binds ``tcp://127.0.0.1:*`` and names its endpoints in its ``service_ready`` log line, so two
 demos, or a test and a demo, never collide.
 
 No stray processes: children are stopped in a ``finally`` (also on Ctrl-C, SIGTERM, SIGHUP and
 errors); each child also gets SIGTERM from the kernel if this process dies without cleaning
-up (``setpriv --pdeathsig``, where available), and the CAN server exits when its stdin closes.
+up (``setpriv --pdeathsig``, where available), and the CAN hub exits when its stdin closes.
 
 Exit status: 0 when the run completed; 1 when it ended on a safety trip, a process failed or
 the time limit passed; 2 for bad options (one line, before any process starts); 130 on Ctrl-C.
@@ -57,6 +57,9 @@ START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = {"service": 20.0, "plant simulator": 10.0, "can-bus": 5.0}
 #: After Ctrl-C during a run: how long the program stop (reference ramp-down) may take [s].
 STOP_RAMP_WAIT_S = 10.0
+#: SCHED_FIFO priority of the loop thread, the CAN hub and the simulator's event loop in real
+#: time (as ``bench loop --priority``).  Applied where permitted; the normal scheduler otherwise.
+REALTIME_PRIORITY = 80
 
 
 class DemoError(RuntimeError):
@@ -94,8 +97,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(lockstep: deterministic and faster)")
     p.add_argument("--can-channel", metavar="vcanN",
                    help="use this SocketCAN virtual interface (e.g. vcan0, see "
-                        "deploy/prepare-control-pc.sh) instead of the loopback python-can-remote "
-                        "bus; needed for --realtime on most machines")
+                        "deploy/prepare-control-pc.sh) instead of the loopback unixcan bus")
     p.add_argument("--timeout", type=float, default=600.0, metavar="S",
                    help="wall-clock limit for the whole demo [s] (default 600); on expiry the "
                         "run is stopped and the demo exits 1")
@@ -303,7 +305,7 @@ def _toml_str(s: str) -> str:
 
 
 def _interface(args: argparse.Namespace) -> str:
-    return "socketcan" if args.can_channel else "remote"
+    return "socketcan" if args.can_channel else "unixcan"
 
 
 def plant_sim_toml(url: str, args: argparse.Namespace) -> str:
@@ -334,6 +336,7 @@ def service_toml(url: str, args: argparse.Namespace, recordings: Path) -> str:
 [loop]
 rate_hz = {int(args.rate_hz)}
 clock = "{clock}"
+sched_fifo_priority = {REALTIME_PRIORITY if args.realtime else 0}
 
 [driver]
 backend = "can"
@@ -569,6 +572,15 @@ def _ready_json(marker: str) -> Callable[[str], dict | None]:
     return match
 
 
+def _set_fifo(pid: int, priority: int) -> None:
+    """SCHED_FIFO for the main thread of ``pid`` -- the simulator's event loop, which answers
+    every SYNC -- where permitted (it only narrows the timing spread; the demo runs without)."""
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):
+        pass
+
+
 # -- the demo -------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
     _check_args(args)
@@ -612,9 +624,9 @@ def run(args: argparse.Namespace) -> int:
     except DemoError as exc:
         hint = ""
         if args.realtime and not args.can_channel and re.search(r"stale|overrun", str(exc)):
-            hint = (" -- in real time the loopback websocket CAN bus must answer within one "
-                    "period, which it does not here: use lockstep (the default), or "
-                    "--can-channel vcan0 on a control PC")
+            hint = (" -- in real time every SYNC must be answered within one period; on a "
+                    "busy machine use lockstep (the default), or --can-channel vcan0 on a "
+                    "control PC")
         console.line(f"shaketable demo: error: {exc}{hint}")
         rc = 1
     finally:
@@ -650,8 +662,8 @@ def _operate(args: argparse.Namespace, console: Console, run_dir: Path, record_a
     def note(what: str) -> Callable[[float], None]:
         return lambda s: console.line(f"        ... still waiting for the {what} ({s:.0f} s)")
 
-    # 1. The CAN bus: one python-can-remote server on 127.0.0.1 (port chosen by the OS), or
-    #    a virtual SocketCAN interface the control PC already has.
+    # 1. The CAN bus: a unixcan hub (Unix-domain sockets, a channel name unique to this
+    #    demo), or a virtual SocketCAN interface the control PC already has.
     t0 = time.monotonic()
     if args.can_channel:
         url = args.can_channel
@@ -661,11 +673,13 @@ def _operate(args: argparse.Namespace, console: Console, run_dir: Path, record_a
                             f"{url} type vcan; ip link set up {url})")
         console.step(1, total, "CAN bus", f"socketcan {url}", time.monotonic() - t0)
     else:
-        can_bus = Child("can-bus", [sys.executable, "-m", "drivers.can_transport", "serve",
-                                    "--channel", f"demo{os.getpid()}"],
+        channel = f"shaketable-demo-{os.getpid()}"
+        can_bus = Child("can-bus", [sys.executable, "-m", "drivers.unix_can", "serve",
+                                    "--channel", channel, "--priority",
+                                    str(REALTIME_PRIORITY if args.realtime else 0)],
                         run_dir / "can-bus.log", run_dir, lease_stdin=True)
         children.append(can_bus)
-        url = can_bus.wait_for(lambda ln: ln.strip() if ln.strip().startswith("ws://") else None,
+        url = can_bus.wait_for(lambda ln: ln.strip() if ln.strip() == channel else None,
                                "its URL", min(deadline, time.monotonic() + START_TIMEOUT_S))
         console.step(1, total, "CAN loopback bus", f"{url}  pid {can_bus.pid}",
                      time.monotonic() - t0)
@@ -680,6 +694,8 @@ def _operate(args: argparse.Namespace, console: Console, run_dir: Path, record_a
     children.append(plant)
     ready = plant.wait_for(_ready_json('"ready"'), "ready",
                            min(deadline, time.monotonic() + START_TIMEOUT_S), note("plant simulator"))
+    if args.realtime:
+        _set_fifo(plant.pid, REALTIME_PRIORITY)
     console.step(2, total, "plant simulator", f"{ready.get('mode', '?')}, {args.mass:g} kg, "
                  f"nodes {ready.get('nodes', {})}  pid {plant.pid}", time.monotonic() - t0)
 

@@ -1,29 +1,37 @@
 """``shaketable bench can``: CAN exchange cost, HIL lockstep throughput, real-time mode.
 
-Figures (medians and percentiles, because the machine is noisy), written as JSON:
+Figures (medians and percentiles, because the machine is noisy), written as JSON.  The
+top-level figures are those of the default loopback transport, ``unixcan``
+(:mod:`drivers.unix_can`: Unix-domain sockets through a hub process):
 
 ``cycle_us_p50`` / ``cycle_us_p99``
     one cycle of the master's cyclic path -- ``CanOpenDriver._write`` (encode + send the
     RPDO) and ``CanOpenDriver._read`` (send SYNC, receive and decode the three TPDOs) -- against
-    a responder that answers each SYNC at once with pre-built TPDOs, on the **test transport**
-    (python-can-remote on 127.0.0.1, responder in another process).  ``transports`` nests the
-    same figures for that transport and for python-can's in-process ``virtual`` bus (responder
-    in a thread).
+    a responder process that answers each SYNC at once with pre-built TPDOs.
 ``round_trip_us_p50`` / ``_p99``
-    one frame out and one back through the test transport (echo process).
+    one frame out and one back (echo by the responder process).
 ``lockstep_cycles_per_s``
     the master against the HIL simulator process in lockstep mode (plant step included).
 ``realtime_1khz``
     the master at 1 kHz with absolute deadlines against the simulator in real-time mode:
-    achieved rate, wake latency of the loop and of the simulator's own clock.
+    achieved rate (skipped deadlines count against it), overruns, wake latency and busy time
+    of the loop, wake latency of the simulator's own clock.
+``transports``
+    the same figures per transport: ``unixcan``, ``remote`` (python-can-remote over a
+    WebSocket on 127.0.0.1) and python-can's in-process ``virtual`` bus (exchange figures only,
+    responder in a thread).
 
-The responder mode (``python -m drivers.bench responder --channel URL``) is the echo and
-TPDO peer used above.
+``--priority N`` runs the master, the hub, the responder and the simulator's event loop under
+SCHED_FIFO while measuring, as ``bench loop --priority`` does for the loop.
+
+The responder mode (``python -m drivers.bench responder --interface I --channel C``) is the
+echo and TPDO peer used above.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -136,29 +144,29 @@ def measure_round_trip(bus, n: int) -> dict:
     return _pct(t)
 
 
-def _responder_process(url: str) -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-m", "drivers.bench", "responder", "--channel", url],
-                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+def _responder_process(interface: str, channel: str) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-m", "drivers.bench", "responder", "--interface", interface,
+                          "--channel", channel], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     if p.stdout.readline().strip() != "ready":
         p.kill()
         raise RuntimeError("bench responder did not start")
     return p
 
 
-def bench_remote(url: str, cycles: int) -> dict:
+def bench_exchange(interface: str, channel: str, cycles: int, priority: int = 0) -> dict:
+    """Cycle and round-trip figures against a responder in another process."""
     from drivers.can_transport import open_bus
 
-    resp = _responder_process(url)
+    resp = _responder_process(interface, channel)
     try:
-        d = _bare_master("remote", url)
+        d = _bare_master(interface, channel)
+        bus = open_bus(interface, channel)
         try:
-            out = {"cycle_us": measure_exchange(d, cycles)}
+            with _fifo(priority, resp.pid):
+                out = {"cycle_us": measure_exchange(d, cycles)}
+                out["round_trip_us"] = measure_round_trip(bus, min(cycles, 3000))
         finally:
             d._bus.shutdown()
-        bus = open_bus("remote", url)
-        try:
-            out["round_trip_us"] = measure_round_trip(bus, min(cycles, 3000))
-        finally:
             bus.shutdown()
     finally:
         resp.terminate()
@@ -187,12 +195,12 @@ def bench_virtual(cycles: int) -> dict:
     return out
 
 
-def bench_lockstep(url: str, cycles: int) -> dict:
+def bench_lockstep(interface: str, channel: str, cycles: int, priority: int = 0) -> dict:
     from drivers.canopen.master import CanOpenDriver
     from plant_sim.hil import HilProcess
 
-    with HilProcess(url, seed=0):
-        d = CanOpenDriver(interface="remote", channel=url, lockstep=True)
+    with HilProcess(channel, interface=interface, seed=0) as sim, _fifo(priority, sim.proc.pid):
+        d = CanOpenDriver(interface=interface, channel=channel, lockstep=True)
         d.open()
         try:
             d.enable()
@@ -213,94 +221,140 @@ def bench_lockstep(url: str, cycles: int) -> dict:
     return {"lockstep_cycles_per_s": cycles / elapsed, "lockstep_cycle_us": _pct(t)}
 
 
-def bench_realtime(url: str, seconds: float, rate_hz: float = 1000.0) -> dict:
-    from drivers.base import DriverError
+@contextlib.contextmanager
+def _fifo(priority: int, *pids: int):
+    """SCHED_FIFO ``priority`` for this thread and the main threads of ``pids`` while measuring
+    (the children start under the normal scheduler: their start-up compiles kernels).  Yields
+    the priority applied, 0 where not asked for or not permitted."""
+    if priority <= 0:
+        yield 0
+        return
+    old = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        for pid in (*pids, 0):
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):
+        os.sched_setscheduler(0, *old)
+        yield 0
+        return
+    try:
+        yield priority
+    finally:
+        os.sched_setscheduler(0, *old)
+
+
+def bench_realtime(interface: str, channel: str, seconds: float, rate_hz: float = 1000.0,
+                   priority: int = 0) -> dict:
+    """The master at ``rate_hz`` with absolute deadlines against the simulator in real-time
+    mode; with ``priority`` the loop and the simulator's event loop run under SCHED_FIFO."""
     from drivers.canopen.master import CanOpenDriver
     from plant_sim.hil import HilProcess
 
-    period = 1.0 / rate_hz
-    n = int(seconds * rate_hz)
     with tempfile.TemporaryDirectory() as tmp:
         stats_path = Path(tmp) / "sim.json"
-        sim = HilProcess(url, mode="realtime", seed=0, stats_out=stats_path)
+        sim = HilProcess(channel, interface=interface, mode="realtime", seed=0, stats_out=stats_path)
         try:
-            d = CanOpenDriver(rate_hz=rate_hz, interface="remote", channel=url, lockstep=False)
+            d = CanOpenDriver(rate_hz=rate_hz, interface=interface, channel=channel, lockstep=False)
             d.open()
-            wake = np.empty(n)
-            busy = np.empty(n)
-            overruns = invalid = errors = 0
             try:
                 d.enable()
-                due = time.monotonic() + 0.1
-                t_start = due
-                for k in range(n):
-                    while True:  # absolute deadlines: sleep the remainder, spin the last 200 us
-                        left = due - time.monotonic()
-                        if left <= 0:
-                            break
-                        if left > 3e-4:
-                            time.sleep(left - 2e-4)
-                    t_wake = time.monotonic()
-                    wake[k] = t_wake - due
-                    try:
-                        s = d.read(period)
-                        invalid += s.valid != 7
-                        d.write(0.0)
-                    except DriverError:
-                        errors += 1
-                    busy[k] = time.monotonic() - t_wake
-                    due += period
-                    now = time.monotonic()
-                    if now > due:  # overrun: skip the missed deadlines instead of catching up
-                        missed = int((now - due) / period) + 1
-                        overruns += 1
-                        due += missed * period
-                elapsed = time.monotonic() - t_start
+                with _fifo(priority, sim.proc.pid) as applied:
+                    out = _realtime_loop(d, int(seconds * rate_hz), 1.0 / rate_hz)
             finally:
                 d.close()
         finally:
             sim.terminate()
         sim_stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
         sim.close()
-    return {"rate_hz_target": rate_hz, "achieved_rate_hz": n / elapsed, "cycles": n, "overruns": overruns,
-            "invalid_samples": invalid, "read_errors": errors, "wake_latency_us": _pct(wake),
-            "cycle_busy_us": _pct(busy), "simulator_tick_wake_latency": sim_stats.get("wake_latency"),
+    return {"rate_hz_target": rate_hz, **out, "sched_fifo_priority": applied,
+            "simulator_tick_wake_latency": sim_stats.get("wake_latency"),
             "simulator_ticks": sim_stats.get("ticks"), "simulator_syncs": sim_stats.get("sync")}
+
+
+def _realtime_loop(d, n: int, period: float) -> dict:
+    from drivers.base import DriverError
+
+    wake = np.empty(n)
+    busy = np.empty(n)
+    overruns = invalid = errors = 0
+    due = time.monotonic() + 0.1
+    t_start = due
+    for k in range(n):
+        while True:  # absolute deadlines: sleep the remainder, spin the last 200 us
+            left = due - time.monotonic()
+            if left <= 0:
+                break
+            if left > 3e-4:
+                time.sleep(left - 2e-4)
+        t_wake = time.monotonic()
+        wake[k] = t_wake - due
+        try:
+            s = d.read(period)
+            invalid += s.valid != 7
+            d.write(0.0)
+        except DriverError:
+            errors += 1
+        busy[k] = time.monotonic() - t_wake
+        due += period
+        now = time.monotonic()
+        if now > due:  # overrun: skip the missed deadlines instead of catching up
+            overruns += 1
+            due += (int((now - due) / period) + 1) * period
+    elapsed = time.monotonic() - t_start
+    return {"achieved_rate_hz": n / elapsed, "cycles": n, "overruns": overruns, "invalid_samples": invalid,
+            "read_errors": errors, "wake_latency_us": _pct(wake), "cycle_busy_us": _pct(busy)}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="JSON file to write")
     p.add_argument("--cycles", type=int, default=5000, help="cycles per exchange/lockstep figure")
     p.add_argument("--realtime-s", type=float, default=3.0, help="duration of the 1 kHz real-time run [s]")
+    p.add_argument("--priority", type=int, default=0, choices=range(0, 100), metavar="0..99",
+                   help="SCHED_FIFO priority of the master, the bus hub, the responder and the "
+                        "simulator while measuring (0: normal scheduler; e.g. 80, as bench loop)")
+
+
+def bench_transport(interface: str, channel: str, cycles: int, realtime_s: float, priority: int) -> dict:
+    """Every figure of one loopback transport (see the module docstring)."""
+    out = bench_exchange(interface, channel, cycles, priority)
+    out.update(bench_lockstep(interface, channel, cycles, priority))
+    out["realtime_1khz"] = bench_realtime(interface, channel, realtime_s, priority=priority)
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.can_transport import RemoteBusServerProcess
+    from drivers.can_transport import RemoteBusServerProcess, UnixBusServerProcess
 
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     with open(out_path, "a"):  # fail now, not after the run, if the file cannot be written
         pass
-    result: dict = {"transport": "remote (python-can-remote on 127.0.0.1, virtual bus in a server process)"}
+    with UnixBusServerProcess(priority=args.priority) as hub:
+        fast = bench_transport("unixcan", hub.channel, args.cycles, args.realtime_s, args.priority)
     with RemoteBusServerProcess(channel="bench-can") as srv:
-        remote = bench_remote(srv.url, args.cycles)
-        virtual = bench_virtual(args.cycles)
-        lock = bench_lockstep(srv.url, args.cycles)
-        rt = bench_realtime(srv.url, args.realtime_s)
-    result.update({
-        "cycle_us_p50": remote["cycle_us"]["p50"], "cycle_us_p99": remote["cycle_us"]["p99"],
-        "round_trip_us_p50": remote["round_trip_us"]["p50"], "round_trip_us_p99": remote["round_trip_us"]["p99"],
-        "transports": {"remote": remote, "virtual": virtual},
-        **lock,
+        remote = bench_transport("remote", srv.url, args.cycles, args.realtime_s, args.priority)
+    virtual = bench_virtual(args.cycles)
+    rt = fast["realtime_1khz"]
+    result = {
+        "transport": "unixcan (Unix-domain SEQPACKET sockets through a hub process)",
+        "cycle_us_p50": fast["cycle_us"]["p50"], "cycle_us_p99": fast["cycle_us"]["p99"],
+        "round_trip_us_p50": fast["round_trip_us"]["p50"], "round_trip_us_p99": fast["round_trip_us"]["p99"],
+        "lockstep_cycles_per_s": fast["lockstep_cycles_per_s"], "lockstep_cycle_us": fast["lockstep_cycle_us"],
         "realtime_1khz": rt,
+        "sched_fifo_priority": args.priority,
+        "transports": {"unixcan": fast, "remote": remote, "virtual": virtual},
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
-        "notes": "cycle = CanOpenDriver write + read against a responder answering SYNC at once; "
-                 "remote includes the loopback round trip, virtual is in-process with a responder thread",
-    })
+        "notes": "cycle = CanOpenDriver write + read against a responder process answering SYNC at once; "
+                 "unixcan and remote include the loopback round trip through their server process, "
+                 "virtual is in-process with a responder thread",
+    }
     out_path.write_text(json.dumps(result, indent=2))
     print(json.dumps({k: result[k] for k in ("cycle_us_p50", "cycle_us_p99", "round_trip_us_p50",
                                              "round_trip_us_p99", "lockstep_cycles_per_s")}, indent=2))
-    print(json.dumps({"realtime_1khz": {k: rt[k] for k in ("achieved_rate_hz", "overruns", "wake_latency_us")}}))
+    print(json.dumps({"realtime_1khz": {k: rt[k] for k in ("achieved_rate_hz", "overruns", "wake_latency_us",
+                                                            "cycle_busy_us")}}))
+    print(json.dumps({"remote": {"cycle_us_p50": remote["cycle_us"]["p50"],
+                                 "realtime_achieved_rate_hz": remote["realtime_1khz"]["achieved_rate_hz"]}}))
     return 0
 
 
@@ -309,7 +363,7 @@ def _responder_main(argv: list[str]) -> int:
 
     p = argparse.ArgumentParser(prog="python -m drivers.bench responder")
     p.add_argument("--channel", required=True)
-    p.add_argument("--interface", default="remote")
+    p.add_argument("--interface", default="unixcan")
     a = p.parse_args(argv)
     r = Responder(open_bus(a.interface, a.channel))
     signal.signal(signal.SIGTERM, lambda *_: r.stop.set())

@@ -1,22 +1,27 @@
-"""CAN transports: open any python-can interface from config, and host the loopback test bus.
+"""CAN transports: open any python-can interface from config, and host the loopback buses.
 
 Production uses ``socketcan`` (``vcan0`` for HIL on a control PC, ``can0`` at 1 Mbit/s on the
-rig).  Machines without kernel CAN use python-can-remote: one small server process hosts a
-python-can ``virtual`` bus and every client (master, HIL simulator, a ``canopen`` peer) joins
-it over a WebSocket on 127.0.0.1 with ``interface="remote"``.  That is a real second process on
-a real transport, which python-can's in-process ``virtual`` interface is not.
+rig).  Machines without kernel CAN use one of two loopback buses, each a real transport
+between real processes (master, HIL simulator, a ``canopen`` peer):
+
+* ``unixcan`` (:mod:`drivers.unix_can`, the default): a hub process and Unix-domain
+  ``SEQPACKET`` sockets, installed as a python-can interface plugin.  No IP at all; tens of
+  microseconds per frame, fast enough for real-time HIL at 1 kHz.
+* ``remote`` (python-can-remote): one small server process hosts a python-can ``virtual`` bus
+  and every client joins it over a WebSocket on 127.0.0.1.  About 1.2 ms per SYNC exchange:
+  lockstep only.  Kept as a second, independent transport.
 
 Rules enforced here, because they are easy to get wrong from a config file:
 
 * the ``remote`` interface may only reach 127.0.0.1 (the server binds there too);
 * ``udp_multicast`` is refused outright (it sends to the LAN).
 
-Command line (used by tests, the bench and the HIL demo)::
+Command line of the remote server (the unixcan hub has its own, ``python -m drivers.unix_can``)::
 
     python -m drivers.can_transport serve [--channel NAME]
 
 prints ``ws://127.0.0.1:PORT/`` (an OS-chosen free port) on its first stdout line and serves
-until SIGTERM/SIGINT or until stdin closes.
+until SIGTERM/SIGINT or until stdin closes.  :func:`bus_server` starts either kind as a child.
 """
 
 from __future__ import annotations
@@ -34,6 +39,10 @@ from drivers.base import DriverOpenError
 
 LOOPBACK = "127.0.0.1"
 FORBIDDEN_INTERFACES = frozenset({"udp_multicast"})
+#: Interfaces without a physical bit rate (the option is not passed to them).
+SOFTWARE_BUSES = frozenset({"virtual", "remote", "unixcan"})
+#: The loopback bus of tests, the bench and the demo on a machine without kernel CAN.
+DEFAULT_LOOPBACK = "unixcan"
 
 _log = logging.getLogger(__name__)
 
@@ -69,7 +78,7 @@ def open_bus(interface: str, channel, bitrate: int | None = None, **options):
     kwargs = dict(options)
     if interface == "remote":
         channel = check_remote_channel(str(channel))
-    if bitrate is not None and interface not in ("virtual", "remote"):
+    if bitrate is not None and interface not in SOFTWARE_BUSES:
         kwargs["bitrate"] = int(bitrate)
     try:
         return can.Bus(interface=interface, channel=channel, **kwargs)
@@ -164,14 +173,20 @@ class RemoteBusServer:
         self.close()
 
 
-class RemoteBusServerProcess:
-    """``python -m drivers.can_transport serve`` as a child process; ``url`` once it listens."""
+class _BusServerProcess:
+    """A bus server as a child process; ``channel`` (what members pass as ``channel=``) once it
+    listens.  Its stdin is the lease: the server exits when this process dies."""
 
-    def __init__(self, channel: str = "shaketable", start_timeout_s: float = 20.0):
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "drivers.can_transport", "serve", "--channel", channel],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.url = _read_url(self.proc, start_timeout_s)
+    interface = ""
+
+    def __init__(self, argv: list[str], start_timeout_s: float):
+        self.proc = subprocess.Popen([sys.executable, *argv], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.channel = _read_ready_line(self.proc, start_timeout_s)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
 
     def close(self) -> None:
         if self.proc.poll() is None:
@@ -185,14 +200,51 @@ class RemoteBusServerProcess:
             if f:
                 f.close()
 
-    def __enter__(self) -> "RemoteBusServerProcess":
+    def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
 
 
-def _read_url(proc: subprocess.Popen, timeout_s: float) -> str:
+class RemoteBusServerProcess(_BusServerProcess):
+    """``python -m drivers.can_transport serve`` as a child process; ``url`` once it listens."""
+
+    interface = "remote"
+
+    def __init__(self, channel: str = "shaketable", start_timeout_s: float = 20.0):
+        super().__init__(["-m", "drivers.can_transport", "serve", "--channel", channel], start_timeout_s)
+        if not self.channel.startswith("ws://"):
+            self.close()
+            raise DriverOpenError(f"CAN remote server did not start: {self.channel}")
+        self.url = self.channel
+
+
+class UnixBusServerProcess(_BusServerProcess):
+    """``python -m drivers.unix_can serve`` (the unixcan hub) as a child process.
+
+    ``channel`` defaults to a name unique to this process; ``priority`` > 0 runs the hub under
+    SCHED_FIFO (where permitted), as a real-time HIL run wants.
+    """
+
+    interface = "unixcan"
+
+    def __init__(self, channel: str | None = None, priority: int = 0, start_timeout_s: float = 20.0):
+        channel = channel or f"shaketable-{os.getpid()}-{id(self):x}"
+        super().__init__(["-m", "drivers.unix_can", "serve", "--channel", channel,
+                          "--priority", str(int(priority))], start_timeout_s)
+
+
+def bus_server(interface: str = DEFAULT_LOOPBACK, channel: str | None = None, **options) -> _BusServerProcess:
+    """A loopback bus server child process for ``interface`` (``unixcan`` or ``remote``)."""
+    if interface == "unixcan":
+        return UnixBusServerProcess(channel, **options)
+    if interface == "remote":
+        return RemoteBusServerProcess(channel or "shaketable", **options)
+    raise ValueError(f"no loopback bus server for interface {interface!r} (unixcan, remote)")
+
+
+def _read_ready_line(proc: subprocess.Popen, timeout_s: float) -> str:
     result: list[str] = []
 
     def reader() -> None:
@@ -202,10 +254,11 @@ def _read_url(proc: subprocess.Popen, timeout_s: float) -> str:
     t.start()
     t.join(timeout_s)
     line = result[0].strip() if result else ""
-    if not line.startswith("ws://"):
+    if not line:
         proc.kill()
-        err = proc.stderr.read() if proc.poll() is not None else ""
-        raise DriverOpenError(f"CAN remote server did not start: {line or 'no output'} {err[-500:]}")
+        proc.wait(5.0)
+        err = proc.stderr.read()
+        raise DriverOpenError(f"CAN bus server did not start: {err.strip()[-500:] or 'no output'}")
     return line
 
 
@@ -215,6 +268,21 @@ def _quiet_can_remote() -> None:
         logging.getLogger(name).setLevel(logging.WARNING)
 
 
+def stdin_lease(on_end) -> None:
+    """Call ``on_end`` when stdin closes: the parent holding our stdin open is a bus server's
+    lease, so when the parent dies the server goes too (not when stdin is a terminal)."""
+    def watch() -> None:
+        try:
+            while sys.stdin.read(1):
+                pass
+        except (OSError, ValueError):
+            pass
+        on_end()
+
+    if not os.isatty(0):
+        threading.Thread(target=watch, name="stdin-lease", daemon=True).start()
+
+
 def _serve(args: argparse.Namespace) -> int:
     server = RemoteBusServer(args.channel)
     print(server.url, flush=True)
@@ -222,17 +290,7 @@ def _serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
 
-    def watch_stdin() -> None:
-        # The parent holding our stdin open is our lease: when it dies, we go too.
-        try:
-            while sys.stdin.read(1):
-                pass
-        except (OSError, ValueError):
-            pass
-        stop.set()
-
-    if not os.isatty(0):
-        threading.Thread(target=watch_stdin, daemon=True).start()
+    stdin_lease(stop.set)
     while not stop.wait(0.2):
         pass
     server.close()
