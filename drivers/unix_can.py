@@ -405,6 +405,10 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         server.serve()
     finally:
+        # Exiting anyway: a second SIGTERM (the lease ended first) must not turn a clean exit
+        # into death by signal once the interpreter has dropped the Python handlers.
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, signal.SIG_IGN)
         server.release()
         print(f"unixcan: {server.stats()}", file=sys.stderr)
     return 0
