@@ -57,9 +57,16 @@ START_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = {"service": 20.0, "plant simulator": 10.0, "can-bus": 5.0}
 #: After Ctrl-C during a run: how long the program stop (reference ramp-down) may take [s].
 STOP_RAMP_WAIT_S = 10.0
-#: SCHED_FIFO priority of the loop thread, the CAN hub and the simulator's event loop in real
-#: time (as ``bench loop --priority``).  Applied where permitted; the normal scheduler otherwise.
+#: SCHED_FIFO priority of the loop thread in real time (as ``bench loop --priority``); the CAN
+#: hub and the simulator's event loop run one and two above it, so that the SYNC's answer
+#: preempts the loop's own busy-wait.  Applied where permitted; the normal scheduler otherwise.
 REALTIME_PRIORITY = 80
+#: Real time: how long a read waits for the SYNC's answer [periods].  On a software bus between
+#: processes the answer needs a few process wake-ups (hundreds of microseconds on a shared
+#: virtual machine), more than the half period the loop waits by default; an answer later
+#: than a period costs an overrun (counted, the missed deadline skipped) instead of a sample
+#: with channels missing, which trips the interlock.
+REALTIME_READ_TIMEOUT_PERIODS = 1.5
 
 
 class DemoError(RuntimeError):
@@ -337,6 +344,7 @@ def service_toml(url: str, args: argparse.Namespace, recordings: Path) -> str:
 rate_hz = {int(args.rate_hz)}
 clock = "{clock}"
 sched_fifo_priority = {REALTIME_PRIORITY if args.realtime else 0}
+{"read_timeout_s = " + repr(REALTIME_READ_TIMEOUT_PERIODS / args.rate_hz) if args.realtime else ""}
 
 [driver]
 backend = "can"
@@ -676,7 +684,7 @@ def _operate(args: argparse.Namespace, console: Console, run_dir: Path, record_a
         channel = f"shaketable-demo-{os.getpid()}"
         can_bus = Child("can-bus", [sys.executable, "-m", "drivers.unix_can", "serve",
                                     "--channel", channel, "--priority",
-                                    str(REALTIME_PRIORITY if args.realtime else 0)],
+                                    str(REALTIME_PRIORITY + 2 if args.realtime else 0)],
                         run_dir / "can-bus.log", run_dir, lease_stdin=True)
         children.append(can_bus)
         url = can_bus.wait_for(lambda ln: ln.strip() if ln.strip() == channel else None,
@@ -695,7 +703,7 @@ def _operate(args: argparse.Namespace, console: Console, run_dir: Path, record_a
     ready = plant.wait_for(_ready_json('"ready"'), "ready",
                            min(deadline, time.monotonic() + START_TIMEOUT_S), note("plant simulator"))
     if args.realtime:
-        _set_fifo(plant.pid, REALTIME_PRIORITY)
+        _set_fifo(plant.pid, REALTIME_PRIORITY + 1)
     console.step(2, total, "plant simulator", f"{ready.get('mode', '?')}, {args.mass:g} kg, "
                  f"nodes {ready.get('nodes', {})}  pid {plant.pid}", time.monotonic() - t0)
 

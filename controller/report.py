@@ -49,12 +49,30 @@ def load_run(path: Path) -> dict:
     return rec
 
 
+def bridge_missing(acc_m_s2: np.ndarray) -> tuple[np.ndarray, int]:
+    """``acc_m_s2`` with its missing samples (NaN) bridged linearly, and how many there were.
+
+    A real-time cycle that got no fresh sample records NaN, as it should; the spectral metrics
+    need a uniform series, so they see the gap bridged, and the report says how many."""
+    acc = np.asarray(acc_m_s2, dtype=float)
+    gap = ~np.isfinite(acc)
+    n = int(gap.sum())
+    if n == 0 or n == acc.size:
+        return acc, n
+    k = np.arange(acc.size)
+    acc = acc.copy()
+    acc[gap] = np.interp(k[gap], k[~gap], acc[~gap])
+    return acc, n
+
+
 def summarize_recording(rec: dict) -> dict:
     from controller.metrics import summarize
 
     dt_s = float(rec["attrs"].get("dt_s") or np.median(np.diff(rec["t_s"])))
-    m = summarize(rec["desired_acc_m_s2"], rec["acc_m_s2"], dt_s)
+    acc, missing = bridge_missing(rec["acc_m_s2"])
+    m = summarize(rec["desired_acc_m_s2"], acc, dt_s)
     m.update(samples=int(rec["t_s"].size), duration_s=float(rec["t_s"].size * dt_s),
+             missing_samples=missing,
              peak_disp_m=float(np.max(np.abs(rec["disp_m"]))),
              peak_valve_cmd_v=float(np.max(np.abs(rec["valve_cmd_v"]))),
              complete=bool(rec["attrs"].get("complete", False)),
@@ -77,7 +95,7 @@ def write_report(path: Path, out: Path) -> dict:
     t = rec["t_s"] - rec["t_s"][0]
     sig = rec["signals"]
     gains = {k: sig[k] for k in ADAPTIVE if k in sig} if kind in ("mrac", "mrac+tvc") else None
-    tr = {"t_s": t, "desired_m_s2": rec["desired_acc_m_s2"], "acc_m_s2": rec["acc_m_s2"]}
+    tr = {"t_s": t, "desired_m_s2": rec["desired_acc_m_s2"], "acc_m_s2": bridge_missing(rec["acc_m_s2"])[0]}
     figs = [F.run_overview(t, rec["desired_acc_m_s2"], rec["acc_m_s2"], rec["disp_m"], rec["valve_cmd_v"],
                            title, out / "overview.png", gains),
             F.spectra({kind: tr}, dt_s, title, out / "spectra.png"),
@@ -93,7 +111,9 @@ def write_report(path: Path, out: Path) -> dict:
              f"- convergence time: {metrics['convergence_s']:.2f} s",
              f"- peak displacement: {1000 * metrics['peak_disp_m']:.1f} mm; peak valve command "
              f"{metrics['peak_valve_cmd_v']:.2f} V",
-             f"- samples: {metrics['samples']} ({metrics['duration_s']:.1f} s); ended: {metrics['end_reason']}"
+             f"- samples: {metrics['samples']} ({metrics['duration_s']:.1f} s"
+             + (f", {metrics['missing_samples']} missing, bridged for the metrics" if metrics["missing_samples"] else "")
+             + f"); ended: {metrics['end_reason']}"
              + ("" if metrics["complete"] else " (file did not end cleanly)"),
              f"- git revision: {a.get('git_revision', 'unknown')}", ""]
     lines += [f"![{p.stem}]({p.name})" for p in figs]

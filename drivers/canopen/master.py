@@ -538,11 +538,12 @@ class CanOpenDriver(Driver):
             self.counters["sync_sent"] += 1
             deadline = t_sync + timeout_s
             while self._cycle_mask != _ALL_BITS:
-                now = time.monotonic()
-                left = deadline - now
-                if left <= 0:
+                left = deadline - time.monotonic()
+                # Past the deadline, still take what has already arrived: this thread may have
+                # been the late one (preempted), not the nodes.
+                msg = self._recv(min(left, _HB_POLL_S) if left > 0 else 0.0)
+                if msg is None and left <= 0:
                     break
-                msg = self._recv(min(left, _HB_POLL_S))
                 if msg is None:
                     # Waiting for a node whose heartbeat has stopped is waiting for nothing.
                     if self._silent_nodes(_ALL_BITS & ~self._cycle_mask, time.monotonic()):
