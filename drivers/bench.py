@@ -14,8 +14,10 @@ top-level figures are those of the default loopback transport, ``unixcan``
     the master against the HIL simulator process in lockstep mode (plant step included).
 ``realtime_1khz``
     the master at 1 kHz with absolute deadlines against the simulator in real-time mode:
-    achieved rate (skipped deadlines count against it), overruns, wake latency and busy time
-    of the loop, wake latency of the simulator's own clock.
+    achieved rate (cycles with a complete sample per second: skipped deadlines, failed reads
+    and samples with channels missing count against it; ``loop_rate_hz`` counts every
+    cycle), overruns, wake latency and busy time of the loop, wake latency of the
+    simulator's own clock.
 ``transports``
     the same figures per transport: ``unixcan``, ``remote`` (python-can-remote over a
     WebSocket on 127.0.0.1) and python-can's in-process ``virtual`` bus (exchange figures only,
@@ -301,7 +303,10 @@ def _realtime_loop(d, n: int, period: float) -> dict:
             overruns += 1
             due += (int((now - due) / period) + 1) * period
     elapsed = time.monotonic() - t_start
-    return {"achieved_rate_hz": n / elapsed, "cycles": n, "overruns": overruns, "invalid_samples": invalid,
+    # Only a cycle with a complete sample counts: a loop that spins on failing reads is not
+    # running at rate.
+    return {"achieved_rate_hz": (n - invalid - errors) / elapsed, "loop_rate_hz": n / elapsed,
+            "cycles": n, "overruns": overruns, "invalid_samples": invalid,
             "read_errors": errors, "wake_latency_us": _pct(wake), "cycle_busy_us": _pct(busy)}
 
 
@@ -309,9 +314,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="JSON file to write")
     p.add_argument("--cycles", type=int, default=5000, help="cycles per exchange/lockstep figure")
     p.add_argument("--realtime-s", type=float, default=3.0, help="duration of the 1 kHz real-time run [s]")
-    p.add_argument("--priority", type=int, default=0, choices=range(0, 100), metavar="0..99",
+    p.add_argument("--priority", type=int, default=80, choices=range(0, 100), metavar="0..99",
                    help="SCHED_FIFO priority of the master, the bus hub, the responder and the "
-                        "simulator while measuring (0: normal scheduler; e.g. 80, as bench loop)")
+                        "simulator while measuring, where permitted (default 80, as bench loop; "
+                        "0: normal scheduler)")
 
 
 def bench_transport(interface: str, channel: str, cycles: int, realtime_s: float, priority: int) -> dict:
@@ -341,7 +347,7 @@ def run(args: argparse.Namespace) -> int:
         "round_trip_us_p50": fast["round_trip_us"]["p50"], "round_trip_us_p99": fast["round_trip_us"]["p99"],
         "lockstep_cycles_per_s": fast["lockstep_cycles_per_s"], "lockstep_cycle_us": fast["lockstep_cycle_us"],
         "realtime_1khz": rt,
-        "sched_fifo_priority": args.priority,
+        "sched_fifo_priority": rt["sched_fifo_priority"],  # as applied (0 where not permitted)
         "transports": {"unixcan": fast, "remote": remote, "virtual": virtual},
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
         "notes": "cycle = CanOpenDriver write + read against a responder process answering SYNC at once; "

@@ -10,7 +10,8 @@ from controller import cli
 
 def test_bench_can_writes_all_figures(tmp_path):
     out = tmp_path / "bench.json"
-    assert cli.main(["bench", "can", "--out", str(out), "--cycles", "300", "--realtime-s", "0.3"]) == 0
+    assert cli.main(["bench", "can", "--out", str(out), "--cycles", "300", "--realtime-s", "0.3",
+                     "--priority", "0"]) == 0
     r = json.loads(out.read_text())
     assert r["transport"].startswith("unixcan")
     for key in ("cycle_us_p50", "cycle_us_p99", "round_trip_us_p50", "round_trip_us_p99",
@@ -27,6 +28,7 @@ def test_bench_can_writes_all_figures(tmp_path):
         assert t["cycle_us"]["n"] == 300 and t["round_trip_us"]["p50"] > 0, transport
     for transport in ("unixcan", "remote"):
         rt = r["transports"][transport]["realtime_1khz"]
-        assert rt["cycles"] == 300 and rt["achieved_rate_hz"] > 0 and rt["wake_latency_us"]["n"] == 300
+        assert rt["cycles"] == 300 and rt["wake_latency_us"]["n"] == 300
+        assert 0 <= rt["achieved_rate_hz"] <= rt["loop_rate_hz"]
         assert rt["simulator_syncs"] > 0 and rt["sched_fifo_priority"] == 0
         assert r["transports"][transport]["lockstep_cycles_per_s"] > 0
