@@ -26,6 +26,14 @@ def _ok(rows: list[dict], metric: str) -> list[dict]:
     return [r for r in rows if r["status"] == "ok" and np.isfinite(r[metric])]
 
 
+def _y_scale(ax, values) -> None:
+    """Log scale where the values span more than two decades (an unstable case beside stable
+    ones would otherwise flatten every stable case onto the axis)."""
+    v = np.asarray([x for x in values if x > 0])
+    if v.size and v.max() > 100.0 * v.min():
+        ax.set_yscale("log")
+
+
 def error_vs_parameters(rows: list[dict], study, path: Path) -> Path:
     """One panel per varied parameter: the primary metric of every case against its value."""
     metric = study.primary
@@ -43,6 +51,7 @@ def error_vs_parameters(rows: list[dict], study, path: Path) -> Path:
                        label=kind if len(methods) == 1 else f"{kind}/{method}")
         ax.set_xlabel(key)
         ax.set_ylabel(metric)
+        _y_scale(ax, [r[metric] for r in ok])
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(keys):]:
         ax.set_visible(False)
@@ -83,6 +92,7 @@ def distributions(rows: list[dict], study, path: Path) -> Path:
         ax.scatter(i + rng.uniform(-0.15, 0.15, len(vals)), vals, s=8, alpha=0.6, color=COLORS.get(g[0]))
     ax.set_xticks(range(1, len(groups) + 1), [f"{k}\n{m}" for k, m in groups], fontsize=8)
     ax.set_ylabel(metric)
+    _y_scale(ax, [r[metric] for r in ok])
     ax.set_title(f"{study.name}: {metric} over {len({r['sample'] for r in ok})} plants "
                  f"x {len({r['motion'] for r in ok})} motions")
     ax.grid(axis="y", alpha=0.3)
