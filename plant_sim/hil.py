@@ -55,7 +55,7 @@ from drivers.base import DriverOpenError
 from drivers.canopen import protocol as P
 from plant_sim import faults as F
 from plant_sim.model import D_T, V_T, X_Q, TablePlant
-from plant_sim.nodes import SensorNode, Transmitter, ValveNode
+from plant_sim.nodes import DigitalOutputNode, SensorNode, Transmitter, ValveNode
 from plant_sim.params import load_plant_params
 
 _log = logging.getLogger(__name__)
@@ -66,7 +66,7 @@ _SECTIONS = {
     "plant": {"rate_hz": 1000.0, "seed": 0, "specimen_mass_kg": 0.0, "params": ""},
     "hil": {"mode": "lockstep", "valve_node_id": P.DEFAULT_VALVE_NODE_ID,
             "lvdt_node_id": P.DEFAULT_LVDT_NODE_ID, "accel_node_id": P.DEFAULT_ACCEL_NODE_ID,
-            "fault_seed": 0, "free_run_s": 10.0},
+            "dio_node_id": P.DEFAULT_DIO_NODE_ID, "fault_seed": 0, "free_run_s": 10.0},
 }
 
 
@@ -137,7 +137,7 @@ class HilSimulator(Transmitter):
     def __init__(self, bus, plant: TablePlant, mode: str = "lockstep",
                  valve_node_id: int = P.DEFAULT_VALVE_NODE_ID, lvdt_node_id: int = P.DEFAULT_LVDT_NODE_ID,
                  accel_node_id: int = P.DEFAULT_ACCEL_NODE_ID, faults: list | None = None,
-                 fault_seed: int = 0, free_run_s: float = 10.0):
+                 fault_seed: int = 0, free_run_s: float = 10.0, dio_node_id: int = P.DEFAULT_DIO_NODE_ID):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}")
         self.bus = bus
@@ -150,14 +150,16 @@ class HilSimulator(Transmitter):
                                serial=0x5E000000 | lvdt_node_id, fault_seed=fault_seed)
         self.accel = SensorNode("accel", accel_node_id, P.EDS_ACCEL, wire.encode_acc, self,
                                 serial=0x5E000000 | accel_node_id, fault_seed=fault_seed)
-        self.nodes = (self.valve, self.lvdt, self.accel)
+        self.supply_on = False
+        self.dio = DigitalOutputNode(dio_node_id, self, self._set_supply, serial=0x5E000000 | dio_node_id,
+                                     fault_seed=fault_seed) if dio_node_id else None
+        self.nodes = (self.valve, self.lvdt, self.accel) + ((self.dio,) if self.dio else ())
         self.schedule = F.FaultSchedule(faults or [])
         self._later: list[tuple[float, object]] = []
         self.bus_off = False
         self._stop = threading.Event()
         self._session = False
         self._first = True
-        self._active_v = 0.0
         self._sync_count = 0
         self._sync_counter_last = 0
         self._t_session = 0.0
@@ -165,9 +167,13 @@ class HilSimulator(Transmitter):
         self._free_run_until = 0.0
         self.wake = _Stats()
         self.counters = {"sync": 0, "sync_gap": 0, "sync_bad_dlc": 0, "ticks": 0, "ticks_skipped": 0,
-                         "unknown_cob_id": 0, "frames_rx": 0, "sessions": 0, "master_lost": 0}
+                         "unknown_cob_id": 0, "frames_rx": 0, "sessions": 0, "master_lost": 0,
+                         "rtr_frames": 0, "extended_frames": 0, "fd_frames": 0, "error_frames": 0,
+                         "bad_dlc": 0}
         self._handlers: dict[int, object] = {P.COB_NMT: self._on_nmt, P.COB_SYNC: self._on_sync,
                                              P.COB_RPDO1_BASE + valve_node_id: self.valve.on_rpdo}
+        if self.dio:
+            self._handlers[P.COB_RPDO1_BASE + dio_node_id] = self.dio.on_rpdo
         for n in self.nodes:
             self._handlers[P.COB_SDO_RX_BASE + n.node_id] = (lambda node: lambda m: node.on_sdo(m.data))(n)
         v = self.valve.store
@@ -213,21 +219,47 @@ class HilSimulator(Transmitter):
         """Serve the bus until :meth:`stop` (or a transport failure)."""
         self.boot()
         recv = self.bus.recv
-        handlers = self._handlers
         while not self._stop.is_set():
             now = time.monotonic()
             wait = self._next_deadline(now) - now
             msg = recv(0.05 if wait > 0.05 else (wait if wait > 0 else 0.0))
             if msg is not None:
-                self.counters["frames_rx"] += 1
-                h = handlers.get(msg.arbitration_id)
-                if h is not None and not msg.is_error_frame and not self.bus_off:
-                    h(msg)
-                elif msg.arbitration_id & ~0x7F == P.COB_HEARTBEAT_BASE and msg.dlc == 1:
-                    self.valve.on_heartbeat(msg.arbitration_id & 0x7F, time.monotonic())
-                elif not self.bus_off:
-                    self.counters["unknown_cob_id"] += 1
+                self.handle_frame(msg)
             self._housekeeping(time.monotonic())
+
+    def handle_frame(self, msg) -> None:
+        """One received frame.  Only classical 11-bit data frames with a consistent DLC are
+        CANopen objects here; everything else (remote, 29-bit, CAN FD, error frames, a DLC that
+        disagrees with the data) is counted and ignored, as is a COB-ID no node consumes."""
+        c = self.counters
+        c["frames_rx"] += 1
+        if msg.is_error_frame:
+            c["error_frames"] += 1
+            return
+        if msg.is_remote_frame:
+            c["rtr_frames"] += 1  # CiA 301 uses no RTR here: never data, never a heartbeat
+            return
+        if msg.is_extended_id:
+            c["extended_frames"] += 1
+            return
+        if msg.is_fd:
+            c["fd_frames"] += 1
+            return
+        if msg.dlc != len(msg.data):
+            c["bad_dlc"] += 1
+            return
+        if self.bus_off:
+            return  # a bus-off controller takes no part in bus traffic
+        cob = msg.arbitration_id
+        h = self._handlers.get(cob)
+        if h is not None:
+            h(msg)
+        elif cob & ~0x7F == P.COB_HEARTBEAT_BASE and cob != P.COB_HEARTBEAT_BASE and len(msg.data) == 1:
+            now = time.monotonic()
+            for n in self.nodes:
+                n.on_heartbeat(cob & 0x7F, now)
+        else:
+            c["unknown_cob_id"] += 1
 
     def _next_deadline(self, now: float) -> float:
         t = min(n.next_hb_t for n in self.nodes)
@@ -248,9 +280,11 @@ class HilSimulator(Transmitter):
             if now >= n.next_hb_t:
                 n.send_heartbeat(now)
         self.valve.check_rpdo(now)
+        if self.dio:
+            self.dio.check_master(now)
         if self.valve.check_master(now):
             self.counters["master_lost"] += 1
-            if self.mode == "lockstep":
+            if self.mode == "lockstep" and self._session:
                 self._free_run_until = now + self.free_run_s
                 self._next_tick = now
         if now >= self._next_tick:
@@ -268,10 +302,12 @@ class HilSimulator(Transmitter):
             self.counters["ticks_skipped"] += n - 10
             n = 10
         free_running = self.mode == "lockstep"
+        valve = self.valve
         for _ in range(n):
-            if free_running:
-                self._active_v = wire.decode_valve(self.valve.valve_command_counts())
-            self.plant.advance(self._active_v)
+            # The valve's own state drives the spool on every step, so a fault reaction
+            # (master lost, RPDO deadline) reaches the physics at once, SYNC or no SYNC.
+            valve.complete_fault_reaction()
+            self.plant.advance(wire.decode_valve(valve.spool_command_counts()))
             self.counters["ticks"] += 1
         if free_running:
             d, a, _ = self.plant.sample()
@@ -298,13 +334,14 @@ class HilSimulator(Transmitter):
         self.counters["sessions"] += 1
         self.plant.reset()
         for n in self.nodes:
-            n.reset_application()  # clears the nodes' fault flags ...
+            n.clear_hil_faults()  # clears the nodes' fault flags ...
             n.store.reset(P.OD_FAULTS, P.OD_FAULTS)  # ... and their fault objects
+        if self.dio:
+            self._set_supply(self.dio.output)
         self.bus_off = False
         self.schedule.restart()
         self._session = True
         self._first = True
-        self._active_v = 0.0
         self._sync_count = 0
         self._t_session = now
         self._free_run_until = 0.0
@@ -326,11 +363,15 @@ class HilSimulator(Transmitter):
         if self._free_run_until and self.mode == "lockstep":
             return  # the master was lost: time is the simulator's own until a new NMT start
         plant = self.plant
+        valve = self.valve
         if self.mode == "lockstep":
             if not self._first:
-                plant.advance(self._active_v)
+                # The command of the period that ends now is what the valve's state drives
+                # (the setpoint made active at the last SYNC, unless a fault reaction or NMT
+                # change has acted since).
+                plant.advance(wire.decode_valve(valve.spool_command_counts()))
             self._first = False
-        self._active_v = wire.decode_valve(self.valve.valve_command_counts())
+        valve.on_sync()
         d, a, p = plant.sample()
         self._sync_count += 1
         if self.schedule.specs:
@@ -350,10 +391,18 @@ class HilSimulator(Transmitter):
         _log.warning("HIL fault %s on %s (node %d) at SYNC %d", spec.kind, role, node.node_id, self._sync_count)
         node.store.set(P.OD_FAULTS, sub, raw)
 
+    def _set_supply(self, output: int) -> None:
+        """The hydraulics output of the DO node: bit 0 on = supply pressure, off = unloaded."""
+        self.supply_on = bool(output & P.DO_HYDRAULICS_ON)
+        set_hydraulics = getattr(self.plant, "set_hydraulics", None)
+        if set_hydraulics is not None:
+            set_hydraulics(self.supply_on)
+
     def stats(self) -> dict:
         return {"mode": self.mode, **self.counters, "wake_latency": self.wake.summary(),
                 "nodes": {n.role: dict(n.counters, nmt_state=int(n.nmt_state)) for n in self.nodes},
-                "valve_state": self.valve.state.name}
+                "valve_state": self.valve.state.name, "valve_fault": self.valve.fault_reason,
+                "supply_on": self.supply_on}
 
 
 class HilProcess:
@@ -450,7 +499,8 @@ def build(cfg: dict):
     bus = open_bus(tr["interface"], tr["channel"], tr["bitrate"])
     h = cfg["hil"]
     sim = HilSimulator(bus, plant, h["mode"], int(h["valve_node_id"]), int(h["lvdt_node_id"]),
-                       int(h["accel_node_id"]), cfg["faults"], int(h["fault_seed"]), float(h["free_run_s"]))
+                       int(h["accel_node_id"]), cfg["faults"], int(h["fault_seed"]), float(h["free_run_s"]),
+                       int(h["dio_node_id"]))
     return bus, sim
 
 
