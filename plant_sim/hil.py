@@ -306,7 +306,7 @@ class HilSimulator(Transmitter):
         for _ in range(n):
             # The valve's own state drives the spool on every step, so a fault reaction
             # (master lost, RPDO deadline) reaches the physics at once, SYNC or no SYNC.
-            valve.complete_fault_reaction()
+            valve.complete_fault_reaction(now)
             self.plant.advance(wire.decode_valve(valve.spool_command_counts()))
             self.counters["ticks"] += 1
         if free_running:

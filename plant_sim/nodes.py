@@ -411,6 +411,8 @@ class ValveNode(CanNode):
     #: Spool position the valve's spring/failsafe function takes with the actuator off
     #: (NOT_READY, INIT, DISABLED, FAULT_INIT, FAULT_DISABLED).  0 = centred (closed, zero-lap).
     failsafe_counts = 0
+    #: How long the fault reaction (spool to the hold setpoint) takes before FAULT_HOLD [s].
+    reaction_time_s = 0.01
 
     def __init__(self, node_id: int, tx: Transmitter, serial: int = 1, fault_seed: int = 0):
         super().__init__(node_id, P.EDS_VALVE, tx, P.VALVE_TPDO, serial, fault_seed)
@@ -421,6 +423,7 @@ class ValveNode(CanNode):
         self._cw_prev = P.CW_INIT        # control word at the previous evaluation (edge of bit R)
         self._fault_from = P.ValveState.NOT_READY
         self._reaction_reported = False
+        self._reaction_t = 0.0
         self.fault_reason = ""
         self._rpdo_deadline_s = 0.0
         self._rpdo_t = 0.0
@@ -503,15 +506,18 @@ class ValveNode(CanNode):
             self._fault_from = self.state
         self.state = P.fault(self.state)
         self._reaction_reported = False
+        self._reaction_t = time.monotonic()
         self.fault_reason = why
         if code is not None:
             self.emcy(code, register)
 
-    def complete_fault_reaction(self) -> None:
-        """FAULT_REACTION ends (TR9/TR12/TR13) once a TPDO reported it, or at once where no
-        TPDO can (NMT not OPERATIONAL)."""
+    def complete_fault_reaction(self, now: float | None = None) -> None:
+        """FAULT_REACTION ends (TR9/TR12/TR13) once a TPDO reported it, at once where no TPDO
+        can (NMT not OPERATIONAL), and on the simulator's own clock (``now``, real-time mode)
+        after :attr:`reaction_time_s` even without SYNC."""
         if self.state is P.ValveState.FAULT_REACTION and (
-                self._reaction_reported or self.nmt_state != P.NmtState.OPERATIONAL):
+                self._reaction_reported or self.nmt_state != P.NmtState.OPERATIONAL
+                or (now is not None and now - self._reaction_t >= self.reaction_time_s)):
             self.state = P.fault_reaction_done(self._fault_from)
 
     def on_master_lost(self, now: float) -> None:

@@ -80,7 +80,8 @@ def test_nmt_sync_and_pdos_with_canopen_as_master(network):
             time.sleep(0.0005)
 
     sync()
-    assert valve.tpdo[1]["Status word"].raw == P.ValveState.DISABLED.status_word
+    # Power-on leaves the valve in INIT (or DISABLED if another test left it there).
+    assert valve.tpdo[1]["Status word"].raw in (P.ValveState.INIT.status_word, P.ValveState.DISABLED.status_word)
     valve.rpdo[1]["Control word"].raw = P.CW_ACTIVE
     valve.rpdo[1]["Spool position setpoint.Setpoint"].raw = wire.encode_valve(1.0)
     valve.rpdo[1].transmit()
@@ -92,6 +93,57 @@ def test_nmt_sync_and_pdos_with_canopen_as_master(network):
     assert valve.tpdo[1]["Spool position actual value.Actual value"].raw > wire.encode_valve(0.9)
     assert disp[-1] * wire.DISP_M_PER_COUNT > 1e-3          # +1 V moved the table > 1 mm in 60 ms
     assert abs(valve.tpdo[1]["Delta-P actual value Pa"].raw) < 21_000_000
+
+
+def test_canopen_master_walks_the_valve_through_init_to_fault_and_reset(network):
+    """INIT -> DISABLED -> HOLD -> ACTIVE -> FAULT (RPDO deadline) -> reset, driven by canopen."""
+    net, n = network
+    valve = n["valve"]
+    valve.nmt.state = "RESET"                                     # power-on again (frames stay in order,
+    status = valve.sdo[0x6041]                                    # so the next SDO sees the new node)
+    assert status.raw == 0x0008                                   # INIT
+    with pytest.raises(canopen.SdoAbortedError) as exc:
+        valve.sdo[0x6040].raw = P.CW_ACTIVE                       # not OPERATIONAL: refused
+    assert exc.value.code == 0x08000022
+    valve.sdo[0x6040].raw = P.CW_DISABLED
+    assert status.raw == 0x0009                                   # DISABLED (TR2)
+    assert valve.sdo[0x6042].raw == 1 and valve.sdo[0x6043].raw == 2   # bus setpoint, spool position
+    valve.sdo[0x1400][5].raw = 30                                 # RPDO deadline 30 ms
+    valve.tpdo.read()
+    valve.rpdo.read()
+    valve.nmt.state = "OPERATIONAL"
+    got = []
+    valve.tpdo[1].add_callback(lambda m: got.append(m["Status word"].raw))
+    counter = itertools.count(1)
+
+    def sync() -> int:
+        k = len(got)
+        net.sync.transmit(next(counter))
+        deadline = time.monotonic() + 2.0
+        while len(got) == k:
+            assert time.monotonic() < deadline, "no valve TPDO after SYNC"
+            time.sleep(0.0005)
+        return got[-1]
+
+    def command(cw: int, volts: float = 0.0) -> int:
+        valve.rpdo[1]["Control word"].raw = cw
+        valve.rpdo[1]["Spool position setpoint.Setpoint"].raw = wire.encode_valve(volts)
+        valve.rpdo[1].transmit()
+        return sync()
+
+    assert command(P.CW_HOLD) == 0x000B                           # HOLD (TR3)
+    assert command(P.CW_ACTIVE, 0.5) == 0x000F                    # ACTIVE (TR4)
+    time.sleep(0.1)                                               # no RPDO for 100 ms > 30 ms
+    assert [sync(), sync()] == [0x0007, 0x0003]                   # FAULT_REACTION once, then FAULT_HOLD
+    assert [e.code for e in valve.emcy.log][-1:] == [0x8250]      # with its reason
+    assert command(P.CW_ACTIVE, 0.5) == 0x0003                    # a control word cannot leave it
+    assert command(P.CW_DISABLED) == 0x0001                       # TR15: FAULT_DISABLED
+    assert command(P.CW_DISABLED | P.CW_RESET_FAULT) == 0x0009    # rising edge of R: DISABLED (TR10)
+    deadline = time.monotonic() + 2.0
+    while valve.emcy.log[-1].code != 0x0000:                      # error reset EMCY
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    valve.sdo[0x1400][5].raw = 0
 
 
 # -- the project's master against canopen's LocalNode -----------------------------------------
@@ -110,9 +162,24 @@ class LocalRig:
             node.nmt.state = "PRE-OPERATIONAL"
         self.valve.rpdo.read(from_od=True)
         self.valve.rpdo.subscribe()
-        self.state, self.cw_prev = P.ValveState.DISABLED, P.CW_DISABLED
+        self.dio = self.net.create_node(4, str(P.EDS_DIO))
+        self.dio.rpdo.read(from_od=True)
+        self.dio.rpdo.subscribe()
+        self.dio.nmt.state = "PRE-OPERATIONAL"
+        self.state, self.cw_prev = P.ValveState.INIT, P.CW_INIT
+        self.valve.add_read_callback(self.on_read)
+        self.valve.add_write_callback(self.on_write)
         self.k = 0
         self.net.subscribe(0x080, self.on_sync)
+
+    def on_read(self, index, subindex, od):
+        return self.state.status_word if index == 0x6041 else None
+
+    def on_write(self, index, subindex, od, data):
+        if index == 0x6040:  # SDO control word: the state machine runs at once
+            cw = od.decode_raw(data)
+            self.state = P.next_state(self.state, cw, self.cw_prev)
+            self.cw_prev = cw
 
     def on_sync(self, can_id, data, timestamp):
         if self.valve.nmt.state != "OPERATIONAL":
@@ -141,6 +208,15 @@ def test_project_master_against_canopen_local_nodes():
         assert d.health()["nodes"]["valve"]["product_code"] == 0x408
         assert rig.valve.sdo[0x1017].raw == 20                           # the master configured it
         assert rig.valve.sdo[0x1016][1].raw == P.heartbeat_consumer_entry(0x7F, 500)
+        assert rig.valve.sdo[0x1019].raw == 240 and rig.valve.sdo[0x1006].raw == 0   # 0x1006 not armed
+        assert rig.lvdt.sdo[0x1006].raw == 0
+        assert rig.dio.sdo[0x6206][1].raw == 1 and rig.dio.sdo[0x6207][1].raw == 0
+        time.sleep(0.05)
+        assert rig.dio.rpdo[1]["Write output 8-bit.Write output 1"].raw == 1   # supply on at start-up
+        d.set_hydraulics(False)
+        time.sleep(0.05)
+        assert rig.dio.rpdo[1]["Write output 8-bit.Write output 1"].raw == 0   # hydraulics off
+        assert d.health()["hydraulics"] == "off"
         d.enable()
         samples = [d.read(0.5) for _ in range(5)]
         assert all(s.valid == Valid.ALL for s in samples)

@@ -261,15 +261,17 @@ def test_master_heartbeat_loss_faults_valve_and_reopen_resets_it(make_sim, open_
     with pytest.raises(DriverIOError, match=r"EMCY 0x8130"):
         while time.monotonic() < t_end:
             d.read(0.5)
-    assert s.sim.valve.state is P.ValveState.FAULT
-    assert s.sim.valve.valve_command_counts() == 0     # fault reaction: hold setpoint
+    assert s.sim.valve.state in (P.ValveState.FAULT_REACTION, P.ValveState.FAULT_HOLD)
+    assert s.sim.valve.spool_command_counts() == 0     # fault reaction: hold setpoint
+    assert not s.sim.supply_on                          # the hydraulics node unloaded the supply
     with pytest.raises(DriverIOError, match="EMCY 0x8130.*reopen"):
         d.enable()
     d.close()
-    d.open()                                           # start-up resets the fault over SDO (TR11)
+    d.open()                                           # start-up resets the fault over SDO (TR15, TR10)
     assert d.health()["valve_state"] == "DISABLED"
     d.enable()
     assert d.read(0.5).is_valid() and d.health()["valve_state"] == "ACTIVE"
+    assert s.sim.supply_on                             # switched on at start-up (frames are in order)
     d.close()
 
 

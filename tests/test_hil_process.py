@@ -143,7 +143,7 @@ def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_r
             while valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_FREE_RUNNING].raw != 1:
                 assert time.monotonic() < deadline, "valve never noticed the lost controller"
                 time.sleep(0.05)
-            assert valve.sdo[0x6041].raw == P.ValveState.FAULT.status_word
+            assert valve.sdo[0x6041].raw == P.ValveState.FAULT_HOLD.status_word
             time.sleep(0.5)   # the simulator's own clock runs the plant on, at the hold setpoint
             v1 = valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw
             d1 = valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_DISP].raw
@@ -227,11 +227,14 @@ def test_a_hung_loop_in_real_time_is_caught_by_the_valves_rpdo_deadline(server):
                 time.sleep(0.001)
             valve = net.add_node(1, str(P.EDS_VALVE))
             assert valve.sdo[0x6041].raw == P.ValveState.ACTIVE.status_word
+            moving_um_s = valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw
             time.sleep(0.5)                      # the loop hangs: no SYNC, no RPDO; heartbeat goes on
-            assert valve.sdo[0x6041].raw == P.ValveState.FAULT.status_word
+            assert valve.sdo[0x6041].raw == P.ValveState.FAULT_HOLD.status_word
             assert valve.sdo[0x1400][5].raw == 30
+            # The fault reaction reached the physics without a SYNC: hold setpoint 0 V, table at rest.
+            assert moving_um_s > 2000 and abs(valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw) < 0.02 * moving_um_s
             deadline = time.monotonic() + 2.0
-            while "0x8250" not in str(d.health()["fault"]):
+            while "0x8250" not in str(d.health()["valve_fault"]):
                 assert time.monotonic() < deadline, d.health()
                 time.sleep(0.05)
             with pytest.raises(DriverIOError, match="EMCY 0x8250"):

@@ -191,7 +191,7 @@ def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_r
             while valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_FREE_RUNNING].raw != 1:
                 assert time.monotonic() < deadline, "the valve never noticed the lost controller"
                 time.sleep(0.05)
-            assert valve.sdo[0x6041].raw == P.ValveState.FAULT.status_word   # fault reaction: hold
+            assert valve.sdo[0x6041].raw == P.ValveState.FAULT_HOLD.status_word   # fault reaction: hold
             time.sleep(1.0)
             vel = [valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw for _ in range(5)]
             assert max(abs(v) for v in vel) < 2000        # < 2 mm/s: the table is at rest

@@ -2,22 +2,26 @@
 
 Two paths, kept apart as CiA 301 keeps SDO apart from PDO:
 
-* **start-up (off the loop)**: the ``canopen`` library, one ``RemoteNode`` per node from the
-  shipped EDS, checks each node's device type 0x1000 and identity 0x1018, checks the PDO
-  communication/mapping objects (0x1400/0x1600, 0x1800/0x1A00) against
-  :mod:`drivers.canopen.protocol`, checks the CiA 404 decimal digits 0x6132 against
-  :mod:`drivers.wire`, and writes the heartbeat times (0x1016/0x1017), the SYNC counter
-  overflow 0x1019, the cycle period 0x1006 and the valve's hold setpoint 0x6314.  A node that
-  does not answer is a :class:`DriverOpenError` naming its node id.  Then NMT start.
+* **start-up (off the loop)**: :mod:`drivers.canopen.startup` with the ``canopen`` library
+  checks and configures every node over SDO (identity, PDO layouts, CiA 404 digits, the
+  valve's state, local bit, device and control mode); every failure is a
+  :class:`DriverOpenError` naming the node and the object.  Then NMT start.
 * **cyclic (the loop)**: python-can directly, with pre-built ``can.Message`` objects and
   :class:`struct.Struct` packers.  ``read`` sends SYNC (with the 0x1019 counter) and collects
   the three TPDOs; ``write`` sends the valve RPDO (control word 0x6040 + setpoint 0x6300),
   which the valve applies at the next SYNC.
 
-Supervision: the master produces its heartbeat (0x700 + master id) from a small thread; it
+Supervision: the master produces its heartbeat (0x700 + master id) as a periodic task; it
 consumes the nodes' heartbeats and EMCYs.  A node whose heartbeat stops, a node that leaves
-OPERATIONAL, an EMCY, a valve status word of FAULT, a bus-off error frame or a failing
-transport is a :class:`DriverIOError` from the next ``read``.  A malformed or unexpected frame
+OPERATIONAL, an EMCY of class error (:func:`protocol.classify_emcy`; warnings are logged and
+counted), a valve in any fault state (with the reason: its EMCY) or in local control, a
+bus-off error frame or a failing transport is a :class:`DriverIOError` from the next
+``read``.  A valve fault is reset by ``disable()``: the rising edge of control word bit R at
+the DISABLED level, as CiA 408 resets it.
+
+Hydraulics: ``set_hydraulics`` writes bit 0 of the CiA 401 digital-output node's output
+0x6200.1 in its RPDO (applied on reception); that node unloads the supply by itself when the
+master's heartbeat stops (error mode 0x6206/0x6207).  A malformed or unexpected frame
 (wrong DLC, unknown COB-ID, value out of range) is counted in ``health()`` and logged on its
 first occurrence; it never raises.
 
@@ -36,6 +40,7 @@ from drivers import wire
 from drivers.base import (Driver, DriverIOError, DriverOpenError, DriverTimeout, Sample, Valid,
                           ValveMode)
 from drivers.canopen import protocol as P
+from drivers.canopen import startup
 from drivers.can_transport import open_bus
 
 _log = logging.getLogger(__name__)
@@ -93,6 +98,9 @@ class CanOpenDriver(Driver):
         per SDO request at start-up (one retry).
     hold_setpoint_v
         written to the valve's 0x6314 hold setpoint.
+    hydraulics_node_id
+        node id of the CiA 401 digital output that switches the hydraulic supply (bit 0 of
+        0x6200.1); 0 = none, and then ``set_hydraulics(False)`` is refused.
     rpdo_timeout_ms
         the valve's RPDO deadline monitoring (0x1400.5 event timer) in real time: an ACTIVE
         valve that gets no setpoint for this long (a hung loop) holds.  Off (0) in lockstep,
@@ -113,10 +121,11 @@ class CanOpenDriver(Driver):
                  hold_setpoint_v: float = 0.0, command_limit_v: float = 10.0,
                  disp_limit_m: float = 0.25, acc_limit_m_s2: float = 39.2266,
                  dp_limit_pa: float = 21.0e6, rpdo_timeout_ms: int = 20,
-                 bus_options: dict | None = None):
+                 hydraulics_node_id: int = P.DEFAULT_DIO_NODE_ID, bus_options: dict | None = None):
         super().__init__(rate_hz, command_limit_v)
-        ids = (valve_node_id, lvdt_node_id, accel_node_id, master_node_id)
-        if len(set(ids)) != 4 or not all(1 <= i <= 127 for i in ids):
+        ids = (valve_node_id, lvdt_node_id, accel_node_id, master_node_id) + \
+            ((hydraulics_node_id,) if hydraulics_node_id else ())
+        if len(set(ids)) != len(ids) or not all(1 <= i <= 127 for i in ids):
             raise DriverOpenError(f"CAN node ids must be distinct and in 1..127, got {ids}")
         if not 0 < heartbeat_period_ms < heartbeat_timeout_ms <= 0xFFFF:
             raise DriverOpenError("need 0 < heartbeat_period_ms < heartbeat_timeout_ms <= 65535, got "
@@ -141,6 +150,10 @@ class CanOpenDriver(Driver):
         self.lvdt = _NodeInfo(lvdt_node_id, "lvdt", P.EDS_LVDT, P.PROFILE_CIA404, _BIT_LVDT)
         self.accel = _NodeInfo(accel_node_id, "accel", P.EDS_ACCEL, P.PROFILE_CIA404, _BIT_ACCEL)
         self.nodes = (self.valve, self.lvdt, self.accel)
+        self.dio = _NodeInfo(hydraulics_node_id, "dio", P.EDS_DIO, P.PROFILE_CIA401, 0) \
+            if hydraulics_node_id else None
+        #: Every node start-up configures and supervises (the cyclic ones, then the DO node).
+        self.all_nodes = self.nodes + ((self.dio,) if self.dio else ())
         self._disp_limit_counts = math.ceil(disp_limit_m / wire.DISP_M_PER_COUNT)
         self._acc_limit_counts = math.ceil(acc_limit_m_s2 / wire.ACC_M_S2_PER_COUNT)
         self._dp_limit_counts = math.ceil(dp_limit_pa / wire.DP_PA_PER_COUNT)
@@ -159,6 +172,9 @@ class CanOpenDriver(Driver):
         self._reset_pending = False
         self._setpoint_counts = 0
         self._valve_state: P.ValveState | None = None
+        self._valve_local = False
+        self._valve_fault: str | None = None   # reason of the valve's fault (resettable)
+        self._reset_cycles = 0
         self._status_mismatch = 0
         self._cycle_mask = 0
         self._draining = False
@@ -171,7 +187,8 @@ class CanOpenDriver(Driver):
         self.counters = {"sync_sent": 0, "rpdo_sent": 0, "tpdo_rx": 0, "late_tpdo": 0,
                          "duplicate_tpdo": 0, "missed_tpdo": 0, "bad_dlc": 0, "unknown_cob_id": 0,
                          "out_of_range": 0, "bad_status_word": 0, "foreign_sync": 0, "emcy": 0,
-                         "heartbeats": 0, "error_frames": 0, "timeouts": 0, "other_frames": 0}
+                         "heartbeats": 0, "error_frames": 0, "timeouts": 0, "other_frames": 0,
+                         "emcy_warnings": 0, "fault_resets": 0}
         self._logged: set = set()
 
     # -- open / close (off the loop) -------------------------------------------------------
@@ -200,13 +217,14 @@ class CanOpenDriver(Driver):
         self._hb_msg = frame(P.COB_HEARTBEAT_BASE + self.master_node_id, 1)
         self._hb_msg.data[0] = P.NmtState.OPERATIONAL
         self._nmt_msg = frame(P.COB_NMT, 2)
+        self._dio_msg = frame(P.COB_RPDO1_BASE + self.dio.node_id, P.DIO_RPDO.size) if self.dio else None
         h = {}
         h[P.COB_TPDO1_BASE + self.valve.node_id] = self._on_valve_tpdo
         h[P.COB_TPDO1_BASE + self.lvdt.node_id] = self._sensor_handler(
             _BIT_LVDT, self._disp_limit_counts, wire.decode_disp, 0, "displacement")
         h[P.COB_TPDO1_BASE + self.accel.node_id] = self._sensor_handler(
             _BIT_ACCEL, self._acc_limit_counts, wire.decode_acc, 1, "acceleration")
-        for n in self.nodes:
+        for n in self.all_nodes:
             h[P.COB_HEARTBEAT_BASE + n.node_id] = self._heartbeat_handler(n)
             h[P.COB_EMCY_BASE + n.node_id] = self._emcy_handler(n)
             h[P.COB_SDO_TX_BASE + n.node_id] = self._ignore
@@ -217,104 +235,50 @@ class CanOpenDriver(Driver):
     def _configure_nodes(self, bus) -> None:
         """SDO start-up path with the ``canopen`` library (CiA 301 SDO; CiA 302-style boot)."""
         import canopen
-        from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
         net = canopen.Network(bus)
         net.NOTIFIER_CYCLE = 0.05  # so stopping the notifier returns promptly
         net.connect()
         try:
             self._nmt(P.NmtCommand.ENTER_PRE_OPERATIONAL, 0)
-            for n in self.nodes:
+            for n in self.all_nodes:
                 rn = canopen.RemoteNode(n.node_id, str(n.eds))
                 rn.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
                 rn.sdo.MAX_RETRIES = 2
                 net.add_node(rn)
-                try:
-                    self._configure_node(n, rn)
-                except SdoCommunicationError as exc:
-                    raise DriverOpenError(f"{n.label()} did not answer on {self.interface}:{self.channel} "
-                                          f"({exc}); is it powered and is its node id {n.node_id}?") from None
-                except SdoAbortedError as exc:
-                    raise DriverOpenError(f"{n.label()} refused start-up configuration: {exc}") from None
+                startup.configure_node(self, n, rn)
         finally:
             if net.notifier is not None:
                 net.notifier.stop(2.0)
             for node_id in list(net.nodes):
                 del net[node_id]
 
-    def _configure_node(self, n: _NodeInfo, rn) -> None:
-        sdo = rn.sdo
-        od = rn.object_dictionary
-        device_type = sdo[0x1000].raw
-        if device_type & 0xFFFF != n.profile:
-            raise DriverOpenError(f"{n.label()}: device type 0x{device_type:08X} is not a CiA {n.profile} device")
-        ident = {"vendor_id": sdo[0x1018][1].raw, "product_code": sdo[0x1018][2].raw,
-                 "revision": sdo[0x1018][3].raw, "serial": sdo[0x1018][4].raw}
-        want_product = od[0x1018][2].default
-        if ident["product_code"] != want_product:
-            raise DriverOpenError(f"{n.label()}: product code 0x{ident['product_code']:08X}, expected "
-                                  f"0x{want_product:08X} from {n.eds.name}")
-        n.identity = ident
-        # The cyclic path assumes these layouts; a node configured otherwise would be decoded wrong.
-        mapping = P.VALVE_TPDO_MAPPING if n is self.valve else P.SENSOR_TPDO_MAPPING
-        self._check_pdo(n, sdo, 0x1800, 0x1A00, P.COB_TPDO1_BASE + n.node_id, mapping)
-        if n is self.valve:
-            self._check_pdo(n, sdo, 0x1400, 0x1600, P.COB_RPDO1_BASE + n.node_id, P.VALVE_RPDO_MAPPING)
-        else:
-            digits = sdo[0x6132][1].raw
-            want = P.LVDT_DECIMAL_DIGITS if n is self.lvdt else P.ACCEL_DECIMAL_DIGITS
-            if digits != want:
-                raise DriverOpenError(f"{n.label()}: 0x6132 decimal digits {digits}, drivers/wire.py needs {want}")
-        sdo[0x1019].raw = P.SYNC_COUNTER_OVERFLOW
-        sdo[0x1006].raw = round(self.period_s * 1e6)
-        sdo[0x1017].raw = self.heartbeat_period_ms
-        if n is self.valve:
-            sdo[0x1016][1].raw = P.heartbeat_consumer_entry(self.master_node_id, self.heartbeat_timeout_ms)
-            sdo[0x6314][1].raw = wire.encode_valve(self.hold_setpoint_v)
-            sdo[0x1400][5].raw = 0 if self.lockstep else self.rpdo_timeout_ms
-            state = P.ValveState.from_status_word(sdo[0x6041].raw)
-            if state is P.ValveState.FAULT:
-                # Reset is the rising edge of control word bit R (TR11).
-                sdo[0x6040].raw = P.CW_DISABLED
-                sdo[0x6040].raw = P.CW_DISABLED | P.CW_RESET_FAULT
-                state = P.ValveState.from_status_word(sdo[0x6041].raw)
-                if state is P.ValveState.FAULT:
-                    raise DriverOpenError(f"{n.label()}: valve stays in FAULT after a fault reset")
-            sdo[0x6040].raw = P.CW_DISABLED
-            self._valve_state = P.ValveState.from_status_word(sdo[0x6041].raw)
-
-    @staticmethod
-    def _check_pdo(n: _NodeInfo, sdo, comm: int, mapping_index: int, cob: int, mapping: tuple) -> None:
-        cob_id = sdo[comm][1].raw
-        if cob_id & 0x8000_0000 or cob_id & 0x7FF != cob:
-            raise DriverOpenError(f"{n.label()}: PDO 0x{comm:04X} COB-ID 0x{cob_id:08X}, expected 0x{cob:03X} valid")
-        if sdo[comm][2].raw != 1:
-            raise DriverOpenError(f"{n.label()}: PDO 0x{comm:04X} transmission type is not 1 (synchronous)")
-        got = tuple(sdo[mapping_index][i + 1].raw for i in range(sdo[mapping_index][0].raw))
-        if got != mapping:
-            raise DriverOpenError(f"{n.label()}: PDO mapping 0x{mapping_index:04X} is "
-                                  f"{[hex(m) for m in got]}, expected {[hex(m) for m in mapping]}")
+    def set_valve_state(self, state: P.ValveState) -> None:
+        """The valve's state as start-up left it (read back over SDO)."""
+        self._valve_state = state
 
     def _start_nodes(self) -> None:
         with self._rx_lock:
             self._drain()
         self._start_heartbeat()
         t0 = time.monotonic()
-        for n in self.nodes:
+        for n in self.all_nodes:
             n.nmt_state = -1
             self._nmt(P.NmtCommand.START, n.node_id)
         deadline = t0 + max(1.0, 4 * self.heartbeat_period_ms * 1e-3)
         with self._rx_lock:
-            while any(n.nmt_state != P.NmtState.OPERATIONAL for n in self.nodes):
+            while any(n.nmt_state != P.NmtState.OPERATIONAL for n in self.all_nodes):
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    missing = [n.label() for n in self.nodes if n.nmt_state != P.NmtState.OPERATIONAL]
+                    missing = [n.label() for n in self.all_nodes if n.nmt_state != P.NmtState.OPERATIONAL]
                     raise DriverOpenError(f"{', '.join(missing)}: no OPERATIONAL heartbeat after NMT start")
                 msg = self._recv(left)
                 if msg is not None:
                     self._dispatch(msg)
         self._fault = None
         self._send_rpdo()
+        if self.dio:  # the supply as the driver starts: on (Driver.hydraulics), until switched off
+            self._send_dio(True)
 
     def _close(self) -> None:
         bus = self._bus
@@ -423,6 +387,11 @@ class CanOpenDriver(Driver):
             return
         handler(msg)
 
+    def _diag_text(self, key, text: str) -> None:
+        if key not in self._logged:  # one log line per kind and COB-ID, the counter for the rest
+            self._logged.add(key)
+            _log.warning("%s", text)
+
     def _diag(self, counter: str, msg, detail: str = "") -> None:
         self.counters[counter] += 1
         key = (counter, msg.arbitration_id)
@@ -453,6 +422,7 @@ class CanOpenDriver(Driver):
         except ValueError:
             self._diag("bad_status_word", msg)
             return
+        self._valve_local = bool(sw & P.SW_LOCAL)
         if -self._dp_limit_counts <= dp <= self._dp_limit_counts:
             self._dp_pa = wire.decode_dp(dp)
             self._cycle_mask |= _BIT_VALVE
@@ -504,9 +474,20 @@ class CanOpenDriver(Driver):
             self.counters["emcy"] += 1
             n.emcy_count += 1
             n.last_emcy = (code, reg)
-            _log.warning("EMCY from %s: code 0x%04X register 0x%02X vendor %s", n.label(), code, reg, vendor.hex())
-            if code != P.EMCY_NO_ERROR:
-                self._fault = self._fault or f"{n.label()} EMCY 0x{code:04X} (error register 0x{reg:02X})"
+            kind = P.classify_emcy(code, reg)
+            what = f"{n.label()} {P.describe_emcy(code, reg)}"
+            if kind is P.EmcyClass.WARNING:
+                self.counters["emcy_warnings"] += 1
+                self._diag_text(("emcy_warning", msg.arbitration_id, code), f"CAN warning: {what}")
+            elif kind is P.EmcyClass.RESET:
+                _log.info("%s", what)
+            elif n is self.valve:
+                # The valve's own fault: shown with this reason, reset by disable() (bit R).
+                self._valve_fault = self._valve_fault or what
+                _log.warning("CAN fault: %s vendor %s", what, vendor.hex())
+            else:
+                self._fault = self._fault or what
+                _log.warning("CAN fault: %s vendor %s", what, vendor.hex())
         return on_emcy
 
     def _on_foreign_sync(self, msg) -> None:
@@ -530,6 +511,7 @@ class CanOpenDriver(Driver):
             self._drain()
             if self._fault:
                 raise DriverIOError(self._fault)
+            self._raise_valve_fault()
             self._sync_counter = self._sync_counter % P.SYNC_COUNTER_OVERFLOW + 1
             self._sync_msg.data[0] = self._sync_counter
             self._cycle_mask = 0
@@ -549,7 +531,7 @@ class CanOpenDriver(Driver):
                         break
                     continue
                 self._dispatch(msg)
-                if self._fault:
+                if self._fault or (self._valve_fault and not self._reset_pending):
                     break
             self._last_read_t = time.monotonic()
             mask = self._cycle_mask
@@ -568,6 +550,13 @@ class CanOpenDriver(Driver):
                     self.counters["timeouts"] += 1
                     raise DriverTimeout(f"no TPDO within {timeout_s * 1e3:.1f} ms of SYNC {self._sync_counter}")
             self._check_valve_state()
+            dio = self.dio
+            # Supervised once it reported OPERATIONAL: without it the supply cannot be cut.
+            if dio is not None and dio.nmt_state == P.NmtState.OPERATIONAL and \
+                    self._last_read_t - dio.hb_t > self.heartbeat_timeout_ms * 1e-3:
+                self._fault = (f"{dio.label()} is silent: no heartbeat for "
+                               f"{1e3 * (self._last_read_t - dio.hb_t):.0f} ms (hydraulics cannot be switched off)")
+                raise DriverIOError(self._fault)
         valid = (Valid.DISP if mask & _BIT_LVDT else 0) | (Valid.ACC if mask & _BIT_ACCEL else 0) | \
                 (Valid.DP if mask & _BIT_VALVE else 0)
         t_s = self._seq * self.period_s if self.lockstep else t_sync - self._t_open
@@ -575,14 +564,35 @@ class CanOpenDriver(Driver):
         self._seq += 1
         return s
 
+    def _raise_valve_fault(self) -> None:
+        """A valve fault (EMCY of class error) the master has not yet asked to reset."""
+        if self._valve_fault and not self._reset_pending:
+            state = self._valve_state
+            raise DriverIOError(f"{self._valve_fault}; valve {state.name if state else 'state unknown'}"
+                                "; disable() resets it")
+
     def _check_valve_state(self) -> None:
         state = self._valve_state
-        if state is P.ValveState.FAULT:
-            if not self._reset_pending:
-                raise DriverIOError(f"{self.valve.label()} reports FAULT (status word 0x{state.value:04X})")
-            return
+        if self._valve_local:
+            raise DriverIOError(f"{self.valve.label()} is in local control (status word bit 4): "
+                                "it ignores the bus")
+        if state.is_fault or state is P.ValveState.NOT_READY:
+            if self._reset_pending:
+                # The reset control word reaches the valve at the next SYNC: give it a few cycles.
+                self._reset_cycles += 1
+                if self._reset_cycles <= 3:
+                    return
+                self._reset_pending = False  # drop bit R, so that the next reset is an edge again
+                raise DriverIOError(f"{self.valve.label()} stays in {state.name} after a fault reset"
+                                    f" ({self._valve_fault or 'no EMCY received'})")
+            self._valve_fault = self._valve_fault or f"{self.valve.label()} reports {state.name}"
+            raise DriverIOError(f"{self.valve.label()} is in {state.name} (status word "
+                                f"0x{state.status_word:04X}): {self._valve_fault}; disable() resets it")
         if self._reset_pending:
-            self._reset_pending = False  # the reset was seen; drop bit R so a later edge can reset again
+            # The reset was seen; drop bit R so a later edge can reset again.
+            self._reset_pending = False
+            self._valve_fault = None
+            self.counters["fault_resets"] += 1
         want = P.control_word_target(self._cw)
         if state is not want:
             # The valve applies the RPDO on the SYNC after it, so one cycle of lag is normal.
@@ -601,15 +611,36 @@ class CanOpenDriver(Driver):
         with self._rx_lock:
             if self._fault and target is not P.ValveState.DISABLED:
                 raise DriverIOError(f"{self._fault}; close and reopen the driver")
-            if self._valve_state is P.ValveState.FAULT:
+            state = self._valve_state
+            in_fault = self._valve_fault or (state is not None and state.is_fault)
+            if in_fault:
                 if target is not P.ValveState.DISABLED:
-                    raise DriverIOError(f"{self.valve.label()} is in FAULT; disable() resets it first")
+                    raise DriverIOError(f"{self.valve.label()} is in "
+                                        f"{state.name if state else 'fault'} ({self._valve_fault}); "
+                                        "disable() resets it first")
+                # CiA 408 reset: the rising edge of bit R at the DISABLED level (TR15, TR10).
                 self._reset_pending = True
-                self._fault = None
+                self._reset_cycles = 0
             self._cw = P.control_word_for(target)
             self._status_mismatch = 0
             if self._bus is not None:
                 self._send_rpdo()
+
+    def _send_dio(self, on: bool) -> None:
+        P.DIO_RPDO.pack_into(self._dio_msg.data, 0, P.DO_HYDRAULICS_ON if on else 0)
+        self._send(self._dio_msg)
+
+    def _set_hydraulics(self, on: bool) -> None:
+        """Bit 0 of the hydraulics node's output 0x6200.1 by its RPDO (one frame, no wait)."""
+        dio = self.dio
+        if dio is None:
+            super()._set_hydraulics(on)
+            return
+        self._send_dio(on)
+        age_s = time.monotonic() - dio.hb_t
+        if dio.nmt_state != P.NmtState.OPERATIONAL or age_s > self.heartbeat_timeout_ms * 1e-3:
+            raise DriverIOError(f"hydraulics {'on' if on else 'off'} sent, but {dio.label()} is not "
+                                f"OPERATIONAL (state 0x{dio.nmt_state & 0xFF:02X}, heartbeat {1e3 * age_s:.0f} ms ago)")
 
     def _health(self) -> dict:
         now = time.monotonic()
@@ -620,10 +651,12 @@ class CanOpenDriver(Driver):
             "lockstep": self.lockstep,
             "sync_counter": self._sync_counter,
             "valve_state": self._valve_state.name if self._valve_state else None,
+            "valve_fault": self._valve_fault,
+            "valve_local": self._valve_local,
             "fault": self._fault,
             **self.counters,
             "nodes": {n.role: {"node_id": n.node_id, "nmt_state": n.nmt_state,
                                "heartbeat_age_ms": round(1e3 * (now - n.hb_t), 1) if n.hb_t else None,
                                "missed_tpdo": n.missed, "emcy": n.emcy_count,
-                               "last_emcy": n.last_emcy, **n.identity} for n in self.nodes},
+                               "last_emcy": n.last_emcy, **n.identity} for n in self.all_nodes},
         }
