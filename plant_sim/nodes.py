@@ -430,7 +430,7 @@ class ValveNode(CanNode):
         self._rpdo_seen = False
         s = self.store
         s.on_write[(0x1400, 5)] = self._set_rpdo_deadline
-        s.on_read[(0x6041, 0)] = lambda: self.status_word
+        s.on_read[(0x6041, 0)] = self._read_status_word
         s.on_write[(0x6040, 0)] = self._sdo_control_word
         s.on_write[(0x6300, 1)] = lambda v: setattr(self, "_sp_rx", v)
         s.on_read[(0x6300, 1)] = lambda: self._sp_rx
@@ -440,6 +440,10 @@ class ValveNode(CanNode):
     @property
     def status_word(self) -> int:
         return self.state.status_word | (P.SW_LOCAL if self.local else 0)
+
+    def _read_status_word(self) -> int:
+        self.complete_fault_reaction()  # a reaction outside OPERATIONAL has ended by the time it is read
+        return self.status_word
 
     @property
     def local(self) -> bool:

@@ -511,7 +511,6 @@ class CanOpenDriver(Driver):
             self._drain()
             if self._fault:
                 raise DriverIOError(self._fault)
-            self._raise_valve_fault()
             self._sync_counter = self._sync_counter % P.SYNC_COUNTER_OVERFLOW + 1
             self._sync_msg.data[0] = self._sync_counter
             self._cycle_mask = 0
@@ -531,7 +530,7 @@ class CanOpenDriver(Driver):
                         break
                     continue
                 self._dispatch(msg)
-                if self._fault or (self._valve_fault and not self._reset_pending):
+                if self._fault:
                     break
             self._last_read_t = time.monotonic()
             mask = self._cycle_mask
@@ -550,6 +549,7 @@ class CanOpenDriver(Driver):
                     self.counters["timeouts"] += 1
                     raise DriverTimeout(f"no TPDO within {timeout_s * 1e3:.1f} ms of SYNC {self._sync_counter}")
             self._check_valve_state()
+            self._raise_valve_fault()
             dio = self.dio
             # Supervised once it reported OPERATIONAL: without it the supply cannot be cut.
             if dio is not None and dio.nmt_state == P.NmtState.OPERATIONAL and \

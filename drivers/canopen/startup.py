@@ -26,7 +26,6 @@ unloads the supply.
 
 from __future__ import annotations
 
-import struct
 import time
 
 from drivers import wire
@@ -61,15 +60,13 @@ class NodeSdo:
                                f"({type(exc).__name__}: {exc})")
 
     def _access(self, verb: str, index: int, sub: int | None, *value):
-        from canopen.sdo.exceptions import SdoError
-
         try:
             var = self._var(index, sub)
             if value:
                 var.raw = value[0]
                 return None
             return var.raw
-        except (SdoError, struct.error, ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:
+        except Exception as exc:  # noqa: BLE001 - whatever a bad answer makes canopen raise
             raise self._fail(exc, verb, index, sub) from None
 
     def read(self, index: int, sub: int | None = None) -> int:
