@@ -188,7 +188,8 @@ class CanOpenDriver(Driver):
                          "duplicate_tpdo": 0, "missed_tpdo": 0, "bad_dlc": 0, "unknown_cob_id": 0,
                          "out_of_range": 0, "bad_status_word": 0, "foreign_sync": 0, "emcy": 0,
                          "heartbeats": 0, "error_frames": 0, "timeouts": 0, "other_frames": 0,
-                         "emcy_warnings": 0, "fault_resets": 0}
+                         "emcy_warnings": 0, "fault_resets": 0, "rtr_frames": 0, "extended_frames": 0,
+                         "fd_frames": 0}
         self._logged: set = set()
 
     # -- open / close (off the loop) -------------------------------------------------------
@@ -381,8 +382,21 @@ class CanOpenDriver(Driver):
             if msg.arbitration_id & P.CAN_ERR_BUSOFF:
                 self._fault = self._fault or f"CAN controller bus-off reported on {self.channel}"
             return
+        # Only classical 11-bit data frames whose DLC matches their data are CANopen objects here.
+        if msg.is_remote_frame:
+            self._diag("rtr_frames", msg)
+            return
+        if msg.is_extended_id:
+            self._diag("extended_frames", msg)
+            return
+        if msg.is_fd:
+            self._diag("fd_frames", msg)
+            return
+        if msg.dlc != len(msg.data):
+            self._diag("bad_dlc", msg)
+            return
         handler = self._handlers.get(msg.arbitration_id)
-        if handler is None or msg.is_remote_frame or msg.is_extended_id:
+        if handler is None:
             self._diag("unknown_cob_id", msg)
             return
         handler(msg)
