@@ -1,33 +1,41 @@
 """``shaketable plant-sim``: the hardware-in-the-loop plant simulator on a CAN transport.
 
 A process of its own that is the rig's CAN nodes (:mod:`plant_sim.nodes`: CiA 408 valve
-node 1, CiA 404 LVDT node 2 and accelerometer node 3 by default) around
-:class:`plant_sim.model.TablePlant`.
+node 1, CiA 404 LVDT node 2 and accelerometer node 3, CiA 401 hydraulics output node 4 by
+default) around :class:`plant_sim.model.TablePlant`.
 
 Per SYNC, in **lockstep** mode (one period per SYNC; deterministic, as fast as the transport
 allows), exactly the order of :class:`drivers.sim.InProcessDriver`:
 
-1. advance the plant one period with the active spool command (not on the first SYNC);
-2. run the valve state machine on the latest RPDO and make the command active: the RPDO
-   setpoint if the valve is ACTIVE, else the hold setpoint 0x6314;
+1. advance the plant one period with the spool command the valve's state drives (the setpoint
+   made active at the previous SYNC, unless a fault reaction or NMT change acted since; not
+   on the first SYNC);
+2. run the valve state machine on the latest RPDO and make its setpoint the active one;
 3. sample the sensors (one ``TablePlant.sample()``);
 4. send the TPDOs: valve, LVDT, accelerometer.
 
 So a lockstep run in-process and one over CAN give bit-identical samples for one seed.  In
 **real-time** mode the plant advances on the simulator's own clock (absolute deadlines at
-the configured rate) and a SYNC does steps 2-4.  The session (plant reset, fault schedule
-restart) begins when the valve enters OPERATIONAL (NMT start).
+the configured rate), every step with the command the valve's present state drives, so a
+fault reaction (master lost, RPDO deadline) reaches the spool at once, SYNC or no SYNC; a
+SYNC does steps 2-4.  The session (plant reset, fault schedule restart) begins when the valve
+enters OPERATIONAL (NMT start).
+
+Only classical 11-bit data frames with a consistent DLC are CANopen objects
+(:meth:`HilSimulator.handle_frame`); remote, 29-bit, CAN FD, error and foreign frames are
+counted and ignored.
 
 Losing the master's heartbeat (valve object 0x1016) is the valve's fault reaction to the hold
-setpoint.  In lockstep mode, where time only moves with SYNC, the simulator then runs the
-plant on its own clock for ``free_run_s`` so the table comes to rest as a real one would.
+setpoint, and the hydraulics output's to its error value (supply off).  In lockstep mode,
+where time only moves with SYNC, the simulator then runs the plant on its own clock for
+``free_run_s`` so the table comes to rest as a real one would.
 
 Config (TOML)::
 
     [transport]  interface = "remote", channel = "ws://127.0.0.1:PORT/", bitrate = 1000000
     [plant]      rate_hz = 1000, seed = 0, specimen_mass_kg = 0.0, params = "" (path)
     [hil]        mode = "lockstep" | "realtime", valve_node_id = 1, lvdt_node_id = 2,
-                 accel_node_id = 3, fault_seed = 0, free_run_s = 10.0
+                 accel_node_id = 3, dio_node_id = 4 (0 = none), fault_seed = 0, free_run_s = 10.0
     [[faults]]   see plant_sim.faults
 
 Command-line options override the file.  On start the process prints one JSON line

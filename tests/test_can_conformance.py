@@ -14,7 +14,7 @@ import pytest
 
 from drivers import DriverIOError, DriverOpenError
 from drivers.canopen import protocol as P
-from plant_sim.nodes import ABORT_GENERAL, SdoAbort
+from plant_sim.sdo_server import ABORT_GENERAL, SdoAbort
 from test_can_master import SimThread
 
 S = P.ValveState
