@@ -87,6 +87,10 @@ def test_lockstep_run_over_can_records_what_the_in_process_run_records(bus_serve
         c_can, core = service({"backend": "can", "can": can_table(bus_server.url)})
         last, rec = one_run(c_can, desired)
         assert core.driver.health()["backend"] == "can"
+        # The valve's CiA 408 state, its fault reason and the hydraulics output reach `status`.
+        drv = c_can.check("status")["driver"]
+        assert drv["valve_state"] in ("DISABLED", "HOLD", "ACTIVE") and drv["valve_fault"] is None
+        assert drv["valve_local"] is False and drv["hydraulics"] == "on"
     assert ref_last["end_reason"] == last["end_reason"] == "completed"
     n = len(desired)
     run = rec["state"] == rec["attrs"]["state_codes"]["RUNNING"]
