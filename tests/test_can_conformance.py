@@ -215,3 +215,25 @@ def test_no_hydraulics_node_means_hydraulics_off_is_refused(sim, drivers_):
     d = opened(s, drivers_, hydraulics_node_id=0)
     with pytest.raises(DriverIOError, match="no hydraulics-off output"):
         d.set_hydraulics(False)
+
+
+@pytest.mark.parametrize("mode,reported", [("enable", ["FAULT_REACTION", "FAULT_HOLD"]),
+                                           ("disable", ["FAULT_REACTION", "FAULT_DISABLED"])])
+def test_a_fault_seen_only_in_the_status_word_is_a_fault_and_reset(sim, drivers_, mode, reported):
+    """No EMCY: the status word alone (0x0007, 0x0003, 0x0001) must stop the master."""
+    s = sim()
+    d = opened(s, drivers_)
+    getattr(d, mode)()
+    for _ in range(3):
+        d.read(0.5)
+    s.sim.valve.fault_reaction("injected")           # between two SYNCs, without an EMCY
+    with pytest.raises(DriverIOError, match=r"valve\) is in FAULT_(REACTION|DISABLED|HOLD) \(status word"):
+        d.read(0.5)
+    assert d.health()["valve_state"] == reported[0]
+    with pytest.raises(DriverIOError, match=reported[1]):
+        d.read(0.5)                                   # the reaction ended at the level it came from
+    assert d.health()["valve_state"] == reported[1]
+    d.disable()
+    d.read(0.5)
+    d.read(0.5)
+    assert d.health()["valve_state"] == "DISABLED" and s.sim.valve.state is S.DISABLED
