@@ -158,7 +158,9 @@ class HilSimulator(Transmitter):
                                serial=0x5E000000 | lvdt_node_id, fault_seed=fault_seed)
         self.accel = SensorNode("accel", accel_node_id, P.EDS_ACCEL, wire.encode_acc, self,
                                 serial=0x5E000000 | accel_node_id, fault_seed=fault_seed)
-        self.supply_on = False
+        # The plant starts at its rated supply; a hydraulics node powers up with its output
+        # off (CiA 401), so with one on the bus the supply is unloaded until a master sets it.
+        self.supply_on = True
         self.dio = DigitalOutputNode(dio_node_id, self, self._set_supply, serial=0x5E000000 | dio_node_id,
                                      fault_seed=fault_seed) if dio_node_id else None
         self.nodes = (self.valve, self.lvdt, self.accel) + ((self.dio,) if self.dio else ())
@@ -192,6 +194,8 @@ class HilSimulator(Transmitter):
         v.on_write[(P.OD_FAULTS, P.VALVE_FAULT_SUB_STIFFNESS_PERMILLE)] = \
             lambda pm: self.plant.set_specimen_stiffness_scale(pm / 1000.0)
         v.on_write[(P.OD_FAULTS, P.VALVE_FAULT_SUB_BUS_OFF)] = self._set_bus_off
+        if self.dio:
+            self._set_supply(self.dio.output)
 
     # -- Transmitter ---------------------------------------------------------------------
     def send(self, msg) -> None:
@@ -400,14 +404,22 @@ class HilSimulator(Transmitter):
         node.store.set(P.OD_FAULTS, sub, raw)
 
     def _set_supply(self, output: int) -> None:
-        """The hydraulics output of the DO node: bit 0 on = supply pressure, off = unloaded."""
-        self.supply_on = bool(output & P.DO_HYDRAULICS_ON)
-        set_hydraulics = getattr(self.plant, "set_hydraulics", None)
-        if set_hydraulics is not None:
-            set_hydraulics(self.supply_on)
+        """The hydraulics output of the DO node (bit 0: supply on) drives the power unit."""
+        on = bool(output & P.DO_HYDRAULICS_ON)
+        if on != self.supply_on:
+            self.supply_on = on
+            self.set_hydraulics(on)
+
+    def set_hydraulics(self, on: bool) -> None:
+        """The power unit behind the simulated rig: off unloads the plant's supply
+        (:meth:`TablePlant.set_hydraulics`), on restores the rated supply.  Driven by the
+        CiA 401 hydraulics output node; runs in the simulator's thread."""
+        self.plant.set_hydraulics(on)
+        _log.warning("HIL hydraulics %s at SYNC %d", "on" if on else "off", self._sync_count)
 
     def stats(self) -> dict:
         return {"mode": self.mode, **self.counters, "wake_latency": self.wake.summary(),
+                "supply_pressure_pa": self.plant.supply_pressure_pa,
                 "nodes": {n.role: dict(n.counters, nmt_state=int(n.nmt_state)) for n in self.nodes},
                 "valve_state": self.valve.state.name, "valve_fault": self.valve.fault_reason,
                 "supply_on": self.supply_on}

@@ -42,6 +42,7 @@ from drivers.base import (Driver, DriverIOError, DriverOpenError, DriverTimeout,
 from drivers.canopen import protocol as P
 from drivers.canopen import startup
 from drivers.can_transport import open_bus
+from drivers.rig import Rig, default_rig
 
 _log = logging.getLogger(__name__)
 
@@ -105,9 +106,10 @@ class CanOpenDriver(Driver):
         the valve's RPDO deadline monitoring (0x1400.5 event timer) in real time: an ACTIVE
         valve that gets no setpoint for this long (a hung loop) holds.  Off (0) in lockstep,
         where time stands still between SYNCs.
-    disp_limit_m, acc_limit_m_s2, dp_limit_pa
-        a decoded process value beyond these is a corrupt frame (counted, channel invalid);
-        the defaults are the sensor ranges of plant_sim/params.toml.
+    rig
+        the rig description (:mod:`drivers.rig`; default drivers/rig.toml): the command limit,
+        the valve's volts per percent, and the sensor ranges beyond which a decoded process
+        value is a corrupt frame (counted, channel invalid).
     bus_options
         extra keyword arguments for the python-can bus.
     """
@@ -118,11 +120,10 @@ class CanOpenDriver(Driver):
                  master_node_id: int = P.DEFAULT_MASTER_NODE_ID, heartbeat_period_ms: int = 50,
                  heartbeat_timeout_ms: int = 250, lockstep: bool = False,
                  lockstep_timeout_s: float = 2.0, sdo_timeout_s: float = 0.3,
-                 hold_setpoint_v: float = 0.0, command_limit_v: float = 10.0,
-                 disp_limit_m: float = 0.25, acc_limit_m_s2: float = 39.2266,
-                 dp_limit_pa: float = 21.0e6, rpdo_timeout_ms: int = 20,
+                 hold_setpoint_v: float = 0.0, rig: Rig | None = None, rpdo_timeout_ms: int = 20,
                  hydraulics_node_id: int = P.DEFAULT_DIO_NODE_ID, bus_options: dict | None = None):
-        super().__init__(rate_hz, command_limit_v)
+        self.rig = rig = rig or default_rig()
+        super().__init__(rate_hz, rig.valve.command_limit_v)
         ids = (valve_node_id, lvdt_node_id, accel_node_id, master_node_id) + \
             ((hydraulics_node_id,) if hydraulics_node_id else ())
         if len(set(ids)) != len(ids) or not all(1 <= i <= 127 for i in ids):
@@ -154,9 +155,10 @@ class CanOpenDriver(Driver):
             if hydraulics_node_id else None
         #: Every node start-up configures and supervises (the cyclic ones, then the DO node).
         self.all_nodes = self.nodes + ((self.dio,) if self.dio else ())
-        self._disp_limit_counts = math.ceil(disp_limit_m / wire.DISP_M_PER_COUNT)
-        self._acc_limit_counts = math.ceil(acc_limit_m_s2 / wire.ACC_M_S2_PER_COUNT)
-        self._dp_limit_counts = math.ceil(dp_limit_pa / wire.DP_PA_PER_COUNT)
+        sn = rig.sensors
+        self._disp_limit_counts = math.ceil(sn.lvdt_range_m / wire.DISP_M_PER_COUNT)
+        self._acc_limit_counts = math.ceil(sn.accel_range_m_s2 / wire.ACC_M_S2_PER_COUNT)
+        self._dp_limit_counts = math.ceil(sn.dp_range_pa / wire.DP_PA_PER_COUNT)
         self._bus = None
         self._rx_lock = threading.Lock()
         self._hb_stop = threading.Event()
@@ -617,7 +619,7 @@ class CanOpenDriver(Driver):
             self._status_mismatch = 0
 
     def _write(self, valve_cmd_v: float) -> None:
-        self._setpoint_counts = wire.encode_valve(valve_cmd_v)
+        self._setpoint_counts = wire.encode_valve(valve_cmd_v, self.rig.valve.full_scale_v)
         self._send_rpdo()
 
     def _set_mode(self, mode: ValveMode) -> None:

@@ -87,10 +87,16 @@ def configure_node(drv, n, rn) -> None:
         raise DriverOpenError(f"{n.label()}: device type 0x{device_type:08X} is not a CiA {n.profile} device")
     ident = {"vendor_id": sdo.read(0x1018, 1), "product_code": sdo.read(0x1018, 2),
              "revision": sdo.read(0x1018, 3), "serial": sdo.read(0x1018, 4)}
-    want_product = rn.object_dictionary[0x1018][2].default
+    want_product, source = rn.object_dictionary[0x1018][2].default, n.eds.name
+    if n.role == "valve":  # the rig file names the valve it was rated with
+        rv = drv.rig.valve
+        want_product, source = rv.product_code, f"the rig file's valve ({rv.model})"
+        if ident["vendor_id"] != rv.vendor_id:
+            raise DriverOpenError(f"{n.label()}: 0x1018:1 vendor-ID 0x{ident['vendor_id']:08X}, expected "
+                                  f"0x{rv.vendor_id:08X} from {source}")
     if ident["product_code"] != want_product:
         raise DriverOpenError(f"{n.label()}: product code 0x{ident['product_code']:08X}, expected "
-                              f"0x{want_product:08X} from {n.eds.name}")
+                              f"0x{want_product:08X} from {source}")
     n.identity = ident
     # The cyclic path assumes these layouts; a node configured otherwise would be decoded wrong.
     if n.role == "dio":
@@ -194,6 +200,6 @@ def configure_valve(drv, n, sdo: NodeSdo) -> None:
             got = sdo.read(index)
             if got != want:
                 raise DriverOpenError(f"{n.label()}: 0x{index:04X} {what} is {got} after writing {want}")
-    sdo.write(0x6314, 1, wire.encode_valve(drv.hold_setpoint_v))
+    sdo.write(0x6314, 1, wire.encode_valve(drv.hold_setpoint_v, drv.rig.valve.full_scale_v))
     sdo.write(0x1400, 5, 0 if drv.lockstep else drv.rpdo_timeout_ms)
     drv.set_valve_state(state)
