@@ -31,7 +31,7 @@ def network(sim):
     net = canopen.Network(open_bus("remote", sim[0]))
     net.connect()
     nodes = {"valve": net.add_node(1, str(P.EDS_VALVE)), "lvdt": net.add_node(2, str(P.EDS_LVDT)),
-             "accel": net.add_node(3, str(P.EDS_ACCEL))}
+             "accel": net.add_node(3, str(P.EDS_ACCEL)), "dio": net.add_node(4, str(P.EDS_DIO))}
     yield net, nodes
     for n in nodes.values():
         n.nmt.state = "PRE-OPERATIONAL"
@@ -57,7 +57,10 @@ def test_sdo_identity_and_parameters(network):
 def test_nmt_sync_and_pdos_with_canopen_as_master(network):
     net, n = network
     valve, lvdt = n["valve"], n["lvdt"]
-    for node in n.values():
+    # The hydraulics output powers up off (CiA 401): a master switches the supply on.
+    n["dio"].sdo[0x6200][1].raw = P.DO_HYDRAULICS_ON
+    pdo_nodes = {role: node for role, node in n.items() if role != "dio"}
+    for node in pdo_nodes.values():
         node.tpdo.read()            # PDO configuration over SDO, as canopen does it
     valve.rpdo.read()
     for node in n.values():
@@ -65,8 +68,8 @@ def test_nmt_sync_and_pdos_with_canopen_as_master(network):
     valve.nmt.wait_for_heartbeat(2.0)
     assert valve.nmt.state == "OPERATIONAL"
     counter = itertools.count(1)
-    received = {role: 0 for role in n}
-    for role, node in n.items():
+    received = {role: 0 for role in pdo_nodes}
+    for role, node in pdo_nodes.items():
         node.tpdo[1].add_callback(lambda _map, role=role: received.__setitem__(role, received[role] + 1))
 
     def sync():
