@@ -153,27 +153,24 @@ def test_a_running_fault_is_shown_with_its_reason_and_reset_by_disable(sim, driv
     net.connect()
     try:
         valve = net.add_node(1, str(P.EDS_VALVE))
-        valve.sdo[0x1400][5].raw = 20          # RPDO deadline 20 ms (the lockstep master leaves it off)
         d.enable()
         for _ in range(5):
             d.read(0.5)
             d.write(0.3)
-        time.sleep(0.1)                        # the loop stalls for 100 ms
-        with pytest.raises(DriverIOError, match=r"valve\) EMCY 0x8250 RPDO deadline expired .*disable\(\) resets it"):
-            for _ in range(3):
-                d.read(0.5)
-                d.write(0.3)
+        # The valve's RPDO-deadline reaction, made between two SYNCs (no clock involved).
+        s.sim.valve.fault_reaction("RPDO deadline expired", P.EMCY_RPDO_TIMEOUT, 0x11)
+        with pytest.raises(DriverIOError, match=r"valve\) .*EMCY 0x8250 RPDO deadline expired .*disable\(\) resets it"):
+            d.read(0.5)
         h = d.health()
         assert h["valve_state"] in ("FAULT_REACTION", "FAULT_HOLD") and "0x8250" in h["valve_fault"]
         with pytest.raises(DriverIOError, match="disable\\(\\) resets it first"):
             d.enable()
-        valve.sdo[0x1400][5].raw = 0
         d.disable()                            # CiA 408: rising edge of bit R at the DISABLED level
         d.read(0.5)
         d.read(0.5)
         h = d.health()
         assert h["valve_state"] == "DISABLED" and h["valve_fault"] is None and h["fault_resets"] == 1
-        assert valve.sdo[0x6041].raw == S.DISABLED.status_word
+        assert valve.sdo[0x6041].raw == S.DISABLED.status_word      # as an independent client reads it
         d.enable()
         d.read(0.5)
         assert d.read(0.5).is_valid() and d.health()["valve_state"] == "ACTIVE"

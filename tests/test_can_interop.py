@@ -111,7 +111,7 @@ def test_canopen_master_walks_the_valve_through_init_to_fault_and_reset(network)
     valve.sdo[0x6040].raw = P.CW_DISABLED
     assert status.raw == 0x0009                                   # DISABLED (TR2)
     assert valve.sdo[0x6042].raw == 1 and valve.sdo[0x6043].raw == 2   # bus setpoint, spool position
-    valve.sdo[0x1400][5].raw = 30                                 # RPDO deadline 30 ms
+    valve.sdo[0x1400][5].raw = 150                                # RPDO deadline 150 ms
     valve.tpdo.read()
     valve.rpdo.read()
     valve.nmt.state = "OPERATIONAL"
@@ -136,7 +136,7 @@ def test_canopen_master_walks_the_valve_through_init_to_fault_and_reset(network)
 
     assert command(P.CW_HOLD) == 0x000B                           # HOLD (TR3)
     assert command(P.CW_ACTIVE, 0.5) == 0x000F                    # ACTIVE (TR4)
-    time.sleep(0.1)                                               # no RPDO for 100 ms > 30 ms
+    time.sleep(0.6)                                               # no RPDO for 600 ms > 150 ms
     assert [sync(), sync()] == [0x0007, 0x0003]                   # FAULT_REACTION once, then FAULT_HOLD
     assert [e.code for e in valve.emcy.log][-1:] == [0x8250]      # with its reason
     assert command(P.CW_ACTIVE, 0.5) == 0x0003                    # a control word cannot leave it

@@ -61,10 +61,9 @@ def test_a_remote_frame_is_no_heartbeat(make):
     sim = make()
     sim.valve.store.set(0x1016, 1, P.heartbeat_consumer_entry(0x7F, 100))
     sim.handle_frame(frame(0x77F, b"\x05"))                                  # monitoring starts
-    t0 = time.monotonic()
-    sim.handle_frame(frame(0x77F, is_remote_frame=True, dlc=1))              # not a heartbeat
-    assert not sim.valve.check_master(t0 + 0.05)
-    assert sim.valve.check_master(t0 + 0.2)                                  # so the master is lost
+    sim.valve._hb_last_t = time.monotonic() - 0.08                           # that heartbeat was 80 ms ago
+    sim.handle_frame(frame(0x77F, is_remote_frame=True, dlc=1))              # not a heartbeat ...
+    assert sim.valve.check_master(time.monotonic() + 0.05)                   # ... so the master is lost
 
 
 @pytest.mark.parametrize("kw", [{"is_extended_id": True}, {"is_fd": True}])
@@ -105,8 +104,9 @@ def test_real_time_master_loss_reaches_the_spool_at_once(make):
     sim.valve.store.set(0x1016, 1, P.heartbeat_consumer_entry(0x7F, 100))
     sim.valve.store.set(0x6314, 1, 0)
     start_active(sim, 1.0)
-    sim.handle_frame(frame(0x77F, b"\x05"))                                  # the master's last heartbeat
+    sim.handle_frame(frame(0x77F, b"\x05"))                                  # the master's last heartbeat ...
     t0 = sim._t_session
+    sim.valve.on_heartbeat(0x7F, t0)                                         # ... at the session's start
     v = run_realtime(sim, t0, range(1, 100))                                 # +1 V, heartbeat fresh
     assert sim.valve.state is S.ACTIVE and v[-1] > 0.02
     v += run_realtime(sim, t0, range(100, 400))                              # master lost at ~100 ms
