@@ -158,8 +158,9 @@ class HilSimulator(Transmitter):
                                serial=0x5E000000 | lvdt_node_id, fault_seed=fault_seed)
         self.accel = SensorNode("accel", accel_node_id, P.EDS_ACCEL, wire.encode_acc, self,
                                 serial=0x5E000000 | accel_node_id, fault_seed=fault_seed)
-        # The plant starts at its rated supply; a hydraulics node powers up with its output
-        # off (CiA 401), so with one on the bus the supply is unloaded until a master sets it.
+        # The plant starts at its rated supply.  A hydraulics node powers up with its output off
+        # (CiA 401); a session (NMT start) runs from the supply its output says, so with one on
+        # the bus the supply is unloaded until a master switches it on.
         self.supply_on = True
         self.dio = DigitalOutputNode(dio_node_id, self, self._set_supply, serial=0x5E000000 | dio_node_id,
                                      fault_seed=fault_seed) if dio_node_id else None
@@ -194,8 +195,6 @@ class HilSimulator(Transmitter):
         v.on_write[(P.OD_FAULTS, P.VALVE_FAULT_SUB_STIFFNESS_PERMILLE)] = \
             lambda pm: self.plant.set_specimen_stiffness_scale(pm / 1000.0)
         v.on_write[(P.OD_FAULTS, P.VALVE_FAULT_SUB_BUS_OFF)] = self._set_bus_off
-        if self.dio:
-            self._set_supply(self.dio.output)
 
     # -- Transmitter ---------------------------------------------------------------------
     def send(self, msg) -> None:

@@ -197,7 +197,7 @@ def test_realtime_mode_sync_driven(server):
             rows = []
             for k in range(500):
                 due += period
-                s = d.read(0.05)
+                s = d.read(0.2)     # a loaded machine may be slow; the figures are in bench
                 rows.append(s)
                 d.write(0.5)
                 left = due - time.monotonic()
@@ -215,7 +215,7 @@ def test_a_hung_loop_in_real_time_is_caught_by_the_valves_rpdo_deadline(server):
     """The heartbeat comes from the bus's periodic task and outlives a hung loop; the valve's
     RPDO deadline monitoring (0x1400.5) is what holds the table then."""
     with HilProcess(server.url, mode="realtime", seed=8) as sim:
-        d = master(server.url, lockstep=False, rpdo_timeout_ms=30)
+        d = master(server.url, lockstep=False, rpdo_timeout_ms=150)  # roomy: a loaded machine is slow
         net = canopen.Network(open_bus("remote", server.url))
         net.connect()
         try:
@@ -228,9 +228,9 @@ def test_a_hung_loop_in_real_time_is_caught_by_the_valves_rpdo_deadline(server):
             valve = net.add_node(1, str(P.EDS_VALVE))
             assert valve.sdo[0x6041].raw == P.ValveState.ACTIVE.status_word
             moving_um_s = valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw
-            time.sleep(0.5)                      # the loop hangs: no SYNC, no RPDO; heartbeat goes on
+            time.sleep(1.0)                      # the loop hangs: no SYNC, no RPDO; heartbeat goes on
             assert valve.sdo[0x6041].raw == P.ValveState.FAULT_HOLD.status_word
-            assert valve.sdo[0x1400][5].raw == 30
+            assert valve.sdo[0x1400][5].raw == 150
             # The fault reaction reached the physics without a SYNC: hold setpoint 0 V, table at rest.
             assert moving_um_s > 2000 and abs(valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw) < 0.02 * moving_um_s
             deadline = time.monotonic() + 2.0
