@@ -188,7 +188,9 @@ def test_runtime_fault_injection_over_sdo(server):
 def test_realtime_mode_sync_driven(server):
     """Real-time mode: the simulator's clock advances the plant; SYNC only samples."""
     with HilProcess(server.url, mode="realtime", seed=3) as sim:
-        d = master(server.url, lockstep=False)
+        # A loaded machine may leave a gap of tens of ms between RPDOs; this test is not about
+        # the valve's RPDO deadline (the next one is), so give it room.
+        d = master(server.url, lockstep=False, rpdo_timeout_ms=500)
         d.open()
         try:
             d.enable()
