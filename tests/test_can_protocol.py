@@ -381,3 +381,35 @@ def test_sensor_stuck_and_noise_faults():
     out = rec.take()
     assert len(out) == 1 and out[0][1].startswith("late:")
     assert s.counters["tpdo_dropped"] == 1 and s.counters["tpdo_late"] == 1
+
+
+# -- the master's view of the valve (drivers/canopen/valve_supervision.py) -------------------
+def test_valve_supervisor_reset_edge_and_failed_reset():
+    from drivers import DriverIOError
+    from drivers.canopen.valve_supervision import RESET_CYCLES, ValveSupervisor
+
+    sv = ValveSupervisor("CAN node 1 (valve)")
+    sv.state = S.DISABLED
+    sv.request(S.ACTIVE)
+    assert sv.control_word == 0x0007
+    assert sv.on_status_word(0x0003) and sv.state is S.FAULT_HOLD
+    with pytest.raises(DriverIOError, match=r"is in FAULT_HOLD \(status word 0x0003\)"):
+        sv.check()
+    with pytest.raises(DriverIOError, match="disable\\(\\) resets it first"):
+        sv.request(S.HOLD)
+    sv.request(S.DISABLED)
+    assert sv.control_word == 0x0009                       # R rises at the DISABLED level
+    for _ in range(RESET_CYCLES):
+        sv.check()                                         # the reset takes a SYNC or two
+    with pytest.raises(DriverIOError, match="stays in FAULT_HOLD after a fault reset"):
+        sv.check()
+    assert sv.control_word == 0x0001                       # R dropped: the next reset is a new edge
+    sv.request(S.DISABLED)
+    assert sv.control_word == 0x0009
+    assert sv.on_status_word(0x0009)
+    sv.check()
+    assert sv.control_word == 0x0001 and sv.fault is None and sv.resets == 1
+    assert not sv.on_status_word(0x0005)                   # no state has that pattern
+    assert sv.on_status_word(0x0019) and sv.local
+    with pytest.raises(DriverIOError, match="local control"):
+        sv.check()

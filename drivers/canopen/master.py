@@ -11,6 +11,9 @@ Two paths, kept apart as CiA 301 keeps SDO apart from PDO:
   the three TPDOs; ``write`` sends the valve RPDO (control word 0x6040 + setpoint 0x6300),
   which the valve applies at the next SYNC.
 
+The valve's CiA 408 state, its fault reason and the control word (with the fault reset) are
+:class:`drivers.canopen.valve_supervision.ValveSupervisor`'s.
+
 Supervision: the master produces its heartbeat (0x700 + master id) as a periodic task; it
 consumes the nodes' heartbeats and EMCYs.  A node whose heartbeat stops, a node that leaves
 OPERATIONAL, an EMCY of class error (:func:`protocol.classify_emcy`; warnings are logged and
@@ -41,6 +44,7 @@ from drivers.base import (Driver, DriverIOError, DriverOpenError, DriverTimeout,
                           ValveMode)
 from drivers.canopen import protocol as P
 from drivers.canopen import startup
+from drivers.canopen.valve_supervision import ValveSupervisor
 from drivers.can_transport import open_bus
 from drivers.rig import Rig, default_rig
 
@@ -170,14 +174,8 @@ class CanOpenDriver(Driver):
     def _reset_cyclic_state(self) -> None:
         self._seq = 0
         self._sync_counter = 0
-        self._cw = P.CW_DISABLED
-        self._reset_pending = False
+        self.valve_sv = ValveSupervisor(self.valve.label())
         self._setpoint_counts = 0
-        self._valve_state: P.ValveState | None = None
-        self._valve_local = False
-        self._valve_fault: str | None = None   # reason of the valve's fault (resettable)
-        self._reset_cycles = 0
-        self._status_mismatch = 0
         self._cycle_mask = 0
         self._draining = False
         self._pv = [0.0, 0.0]  # last displacement [m], acceleration [m/s^2]
@@ -190,7 +188,7 @@ class CanOpenDriver(Driver):
                          "duplicate_tpdo": 0, "missed_tpdo": 0, "bad_dlc": 0, "unknown_cob_id": 0,
                          "out_of_range": 0, "bad_status_word": 0, "foreign_sync": 0, "emcy": 0,
                          "heartbeats": 0, "error_frames": 0, "timeouts": 0, "other_frames": 0,
-                         "emcy_warnings": 0, "fault_resets": 0, "rtr_frames": 0, "extended_frames": 0,
+                         "emcy_warnings": 0, "rtr_frames": 0, "extended_frames": 0,
                          "fd_frames": 0}
         self._logged: set = set()
 
@@ -258,7 +256,7 @@ class CanOpenDriver(Driver):
 
     def set_valve_state(self, state: P.ValveState) -> None:
         """The valve's state as start-up left it (read back over SDO)."""
-        self._valve_state = state
+        self.valve_sv.state = state
 
     def _start_nodes(self) -> None:
         with self._rx_lock:
@@ -288,7 +286,7 @@ class CanOpenDriver(Driver):
         try:
             if bus is not None:
                 with self._rx_lock:
-                    self._cw = P.CW_DISABLED
+                    self.valve_sv.cw = P.CW_DISABLED
                     try:
                         self._send_rpdo()
                         self._nmt(P.NmtCommand.ENTER_PRE_OPERATIONAL, 0)
@@ -361,8 +359,7 @@ class CanOpenDriver(Driver):
         self._send(self._nmt_msg)
 
     def _send_rpdo(self) -> None:
-        cw = self._cw | (P.CW_RESET_FAULT if self._reset_pending else 0)
-        P.VALVE_RPDO.pack_into(self._rpdo_msg.data, 0, cw, self._setpoint_counts)
+        P.VALVE_RPDO.pack_into(self._rpdo_msg.data, 0, self.valve_sv.control_word, self._setpoint_counts)
         self._send(self._rpdo_msg)
         self.counters["rpdo_sent"] += 1
 
@@ -433,18 +430,14 @@ class CanOpenDriver(Driver):
         if not self._take(_BIT_VALVE, msg):
             return
         sw, spool, dp = P.VALVE_TPDO.unpack_from(msg.data)
-        try:
-            state = P.ValveState.from_status_word(sw)
-        except ValueError:
+        if not self.valve_sv.on_status_word(sw):
             self._diag("bad_status_word", msg)
             return
-        self._valve_local = bool(sw & P.SW_LOCAL)
         if -self._dp_limit_counts <= dp <= self._dp_limit_counts:
             self._dp_pa = wire.decode_dp(dp)
             self._cycle_mask |= _BIT_VALVE
         else:
             self._diag("out_of_range", msg, "delta-P")
-        self._valve_state = state
         self._spool_counts = spool
         self.counters["tpdo_rx"] += 1
 
@@ -499,7 +492,7 @@ class CanOpenDriver(Driver):
                 _log.info("%s", what)
             elif n is self.valve:
                 # The valve's own fault: shown with this reason, reset by disable() (bit R).
-                self._valve_fault = self._valve_fault or what
+                self.valve_sv.on_error(what)
                 _log.warning("CAN fault: %s vendor %s", what, vendor.hex())
             else:
                 self._fault = self._fault or what
@@ -564,8 +557,7 @@ class CanOpenDriver(Driver):
                 if mask == 0:
                     self.counters["timeouts"] += 1
                     raise DriverTimeout(f"no TPDO within {timeout_s * 1e3:.1f} ms of SYNC {self._sync_counter}")
-            self._check_valve_state()
-            self._raise_valve_fault()
+            self.valve_sv.check()
             dio = self.dio
             # Supervised once it reported OPERATIONAL: without it the supply cannot be cut.
             if dio is not None and dio.nmt_state == P.NmtState.OPERATIONAL and \
@@ -580,44 +572,6 @@ class CanOpenDriver(Driver):
         self._seq += 1
         return s
 
-    def _raise_valve_fault(self) -> None:
-        """A valve fault (EMCY of class error) the master has not yet asked to reset."""
-        if self._valve_fault and not self._reset_pending:
-            state = self._valve_state
-            raise DriverIOError(f"{self._valve_fault}; valve {state.name if state else 'state unknown'}"
-                                "; disable() resets it")
-
-    def _check_valve_state(self) -> None:
-        state = self._valve_state
-        if self._valve_local:
-            raise DriverIOError(f"{self.valve.label()} is in local control (status word bit 4): "
-                                "it ignores the bus")
-        if state.is_fault or state is P.ValveState.NOT_READY:
-            if self._reset_pending:
-                # The reset control word reaches the valve at the next SYNC: give it a few cycles.
-                self._reset_cycles += 1
-                if self._reset_cycles <= 3:
-                    return
-                self._reset_pending = False  # drop bit R, so that the next reset is an edge again
-                raise DriverIOError(f"{self.valve.label()} stays in {state.name} after a fault reset"
-                                    f" ({self._valve_fault or 'no EMCY received'})")
-            self._valve_fault = self._valve_fault or f"{self.valve.label()} reports {state.name}"
-            raise DriverIOError(f"{self.valve.label()} is in {state.name} (status word "
-                                f"0x{state.status_word:04X}): {self._valve_fault}; disable() resets it")
-        if self._reset_pending:
-            # The reset was seen; drop bit R so a later edge can reset again.
-            self._reset_pending = False
-            self._valve_fault = None
-            self.counters["fault_resets"] += 1
-        want = P.control_word_target(self._cw)
-        if state is not want:
-            # The valve applies the RPDO on the SYNC after it, so one cycle of lag is normal.
-            self._status_mismatch += 1
-            if self._status_mismatch > 2:
-                raise DriverIOError(f"{self.valve.label()} is {state.name}, commanded {want.name}")
-        else:
-            self._status_mismatch = 0
-
     def _write(self, valve_cmd_v: float) -> None:
         self._setpoint_counts = wire.encode_valve(valve_cmd_v, self.rig.valve.full_scale_v)
         self._send_rpdo()
@@ -627,18 +581,7 @@ class CanOpenDriver(Driver):
         with self._rx_lock:
             if self._fault and target is not P.ValveState.DISABLED:
                 raise DriverIOError(f"{self._fault}; close and reopen the driver")
-            state = self._valve_state
-            in_fault = self._valve_fault or (state is not None and state.is_fault)
-            if in_fault:
-                if target is not P.ValveState.DISABLED:
-                    raise DriverIOError(f"{self.valve.label()} is in "
-                                        f"{state.name if state else 'fault'} ({self._valve_fault}); "
-                                        "disable() resets it first")
-                # CiA 408 reset: the rising edge of bit R at the DISABLED level (TR15, TR10).
-                self._reset_pending = True
-                self._reset_cycles = 0
-            self._cw = P.control_word_for(target)
-            self._status_mismatch = 0
+            self.valve_sv.request(target)
             if self._bus is not None:
                 self._send_rpdo()
 
@@ -666,11 +609,10 @@ class CanOpenDriver(Driver):
             "channel": str(self.channel),
             "lockstep": self.lockstep,
             "sync_counter": self._sync_counter,
-            "valve_state": self._valve_state.name if self._valve_state else None,
-            "valve_fault": self._valve_fault,
-            "valve_local": self._valve_local,
+            **self.valve_sv.health(),
             "fault": self._fault,
             **self.counters,
+            "fault_resets": self.valve_sv.resets,
             "nodes": {n.role: {"node_id": n.node_id, "nmt_state": n.nmt_state,
                                "heartbeat_age_ms": round(1e3 * (now - n.hb_t), 1) if n.hb_t else None,
                                "missed_tpdo": n.missed, "emcy": n.emcy_count,
