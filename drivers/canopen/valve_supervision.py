@@ -72,6 +72,8 @@ class ValveSupervisor:
     def check(self) -> None:
         """After each cycle's TPDO: DriverIOError when the valve cannot be driven as commanded."""
         state = self.state
+        if state is None:
+            return  # nothing reported yet (start-up reads it; a bare cyclic path may not)
         if self.local:
             raise DriverIOError(f"{self.label} is in local control (status word bit 4): it ignores the bus")
         if state.is_fault or state is P.ValveState.NOT_READY:
