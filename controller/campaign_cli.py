@@ -98,7 +98,7 @@ def _simulate(args: argparse.Namespace) -> int:
         from controller.params import load_controller_params
         figures.run_overview(traces["t_s"], traces["desired_m_s2"], traces["acc_m_s2"], traces["disp_m"],
                              traces["valve_cmd_v"], title, args.out / "overview.png", gains,
-                             stroke_m=load_plant_params().table.stroke_m,
+                             stroke_m=default_rig().table.stroke_m,
                              command_limit_v=load_controller_params().mrac.command_limit_v)
         figures.spectra({args.controller: traces}, 1.0 / args.rate_hz, title, args.out / "spectra.png")
         print(f"  wrote {args.out}/metrics.json, overview.png, spectra.png")

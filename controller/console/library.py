@@ -78,10 +78,10 @@ def list_records(paths: Mapping[str, Any]) -> list[dict[str, Any]]:
 
 
 @functools.lru_cache(maxsize=4)
-def _plant_params(path: str):
-    from plant_sim.params import load_plant_params
+def _rig(path: str):
+    from drivers.rig import load_rig
 
-    return load_plant_params(path or None)
+    return load_rig(path or None)
 
 
 def preview(paths: Mapping[str, Any], rate_hz: float, record: str, scale: float,
@@ -97,7 +97,7 @@ def preview(paths: Mapping[str, Any], rate_hz: float, record: str, scale: float,
     try:
         gm = motion.resolve(record, records_dir=paths.get("records_dir") or None)
         prepared = motion.prepare(gm, rate_hz, scale=scale)
-        report = motion.check_feasibility(prepared, _plant_params(paths.get("plant_params_path") or ""),
+        report = motion.check_feasibility(prepared, _rig(paths.get("rig_path") or ""),
                                           mass_kg, raise_if_infeasible=False)
     except (ValueError, OSError) as exc:
         raise LibraryError(f"record {record!r}: {exc}") from None

@@ -479,7 +479,6 @@ class ServiceCore:
             out["driver"] = self.driver.health()
         except Exception as exc:
             out["driver"] = {"error": str(exc)}
-        out["hydraulics"] = out["driver"].get("hydraulics", "unknown")  # the output as driven
         if lp.driver_open_error:
             out["driver"]["open_error"] = lp.driver_open_error
         if run is not None:
@@ -493,15 +492,19 @@ class ServiceCore:
     def _console_status(self, health: Mapping[str, Any]) -> dict[str, Any]:
         """What a live operator display needs beside the snapshot: the valve mode, the
         hydraulics, every limit with its value (a load may change them, so they are read here,
-        not from the config), the table's ratings that the feasibility check uses, and where
-        the records, the recordings and the plant parameters are on this host."""
+        not from the config), the table's ratings that the feasibility check uses (the rig
+        file's), and where the records, the recordings, the rig file and the plant parameters
+        are on this host."""
         from pathlib import Path
 
         lim = self.limits
-        t = self.plant_params.table
+        t = self.rig.table
         return {
             "valve_mode": health.get("mode"),
-            "hydraulics": {"on": health.get("hydraulics"), "off_output": self.loop.hydraulics_off},
+            # output: the hydraulics output as the driver last drove it ("on"/"off");
+            # off_output: the loop raised hydraulics-off (an interlock), until a reset.
+            "hydraulics": {"output": health.get("hydraulics", "unknown"),
+                           "off_output": self.loop.hydraulics_off},
             "limits": {"stroke_m": lim.stroke_m, "stop_within_m": lim.stop_within_m,
                        "velocity_limit_m_s": lim.velocity_limit_m_s,
                        "accel_limit_m_s2": lim.accel_limit_m_s2,
@@ -515,6 +518,7 @@ class ServiceCore:
             "paths": {"records_dir": self.config.controller.records_dir,
                       "recording_dir": str(Path(self.config.recording.dir).resolve()),
                       "plant_params_path": self.config.plant.params_path,
+                      "rig_path": str(Path(self.rig.origin).resolve()),
                       "check_feasibility": self.config.controller.check_feasibility},
         }
 

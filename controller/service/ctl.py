@@ -356,8 +356,9 @@ def format_status(reply: P.Reply, full: bool = False) -> str:
         if safety.get("hydraulics_off"):
             text += "; HYDRAULICS OFF"
         lines.append(_row("safety", text))
-    if r.get("hydraulics"):
-        lines.append(_row("hydraulics", str(r["hydraulics"])))  # the output as the driver drives it
+    hyd = r.get("hydraulics")
+    if isinstance(hyd, dict) and hyd.get("output"):
+        lines.append(_row("hydraulics", str(hyd["output"])))  # the output as the driver drives it
     trips = safety.get("trips") if isinstance(safety.get("trips"), list) else None
     last_trip = trips[-1] if trips else r.get("last_trip")
     lines.append(_row("last trip", _trip_text(last_trip)))

@@ -81,10 +81,10 @@ def auto_scale(motion: MotionSpec, rate_hz: float, records_dir: str | None, heav
     from controller.campaign import SCALE_MARGIN
     from controller.motion import check_feasibility
     from controller.motion.feasibility import InfeasibleRecord
-    from plant_sim.params import load_plant_params
+    from drivers.rig import default_rig
 
     try:
-        check_feasibility(prepared_motion(motion, 1.0, rate_hz, records_dir), load_plant_params(), heaviest_kg)
+        check_feasibility(prepared_motion(motion, 1.0, rate_hz, records_dir), default_rig(), heaviest_kg)
         return 1.0
     except InfeasibleRecord as exc:
         return round(SCALE_MARGIN * exc.max_scale, 3)

@@ -171,7 +171,7 @@ function panel() {
   if (d.state) setState(d.state);
   $("p-valve-mode").textContent = s.valve_mode || "–";
   const h = s.hydraulics;
-  $("p-hydraulics").textContent = h ? (h.off_output ? "OFF (interlock output)" : String(h.on)) : "–";
+  $("p-hydraulics").textContent = h ? (h.off_output ? "OFF (interlock output)" : String(h.output)) : "–";
   const ld = s.loaded;
   $("p-loaded").textContent = ld ? `${ld.record}, ×${fmt(ld.scale, 2)}, ${fmt(ld.mass_kg, 0)} kg, ${ld.controller}` : "nothing loaded";
   const run = s.run;
