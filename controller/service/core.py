@@ -479,7 +479,6 @@ class ServiceCore:
             out["driver"] = self.driver.health()
         except Exception as exc:
             out["driver"] = {"error": str(exc)}
-        out["hydraulics"] = out["driver"].get("hydraulics", "unknown")  # the output as driven
         if lp.driver_open_error:
             out["driver"]["open_error"] = lp.driver_open_error
         if run is not None:
@@ -487,7 +486,41 @@ class ServiceCore:
                           "n_samples": run.controller.n_samples, "rows": run.rows,
                           "recording": str(run.recording.path) if run.recording else None,
                           "progress": run.controller.k / max(1, run.controller.n_samples)}
+        out.update(self._console_status(out["driver"]))
         return out
+
+    def _console_status(self, health: Mapping[str, Any]) -> dict[str, Any]:
+        """What a live operator display needs beside the snapshot: the valve mode, the
+        hydraulics, every limit with its value (a load may change them, so they are read here,
+        not from the config), the table's ratings that the feasibility check uses (the rig
+        file's), and where the records, the recordings, the rig file and the plant parameters
+        are on this host."""
+        from pathlib import Path
+
+        lim = self.limits
+        t = self.rig.table
+        return {
+            "valve_mode": health.get("mode"),
+            # output: the hydraulics output as the driver last drove it ("on"/"off");
+            # off_output: the loop raised hydraulics-off (an interlock), until a reset.
+            "hydraulics": {"output": health.get("hydraulics", "unknown"),
+                           "off_output": self.loop.hydraulics_off},
+            "limits": {"stroke_m": lim.stroke_m, "stop_within_m": lim.stop_within_m,
+                       "velocity_limit_m_s": lim.velocity_limit_m_s,
+                       "accel_limit_m_s2": lim.accel_limit_m_s2,
+                       "force_limit_n": lim.force_limit_n, "piston_area_m2": lim.piston_area_m2,
+                       "command_limit_v": lim.valve_saturation_v / self.config.safety.valve_saturation_frac,
+                       "valve_saturation_v": lim.valve_saturation_v,
+                       "tracking_rms_m_s2": lim.tracking_rms_m_s2,
+                       "max_consecutive_overruns": self.config.loop.max_consecutive_overruns},
+            "ratings": {"stroke_m": t.stroke_m, "velocity_limit_m_s": t.velocity_limit_m_s,
+                        "force_limit_n": t.force_limit_n},
+            "paths": {"records_dir": self.config.controller.records_dir,
+                      "recording_dir": str(Path(self.config.recording.dir).resolve()),
+                      "plant_params_path": self.config.plant.params_path,
+                      "rig_path": str(Path(self.rig.origin).resolve()),
+                      "check_feasibility": self.config.controller.check_feasibility},
+        }
 
     # -- preparation (operator thread) -------------------------------------------------------------
     def _load_controller_params(self) -> Any:
