@@ -262,3 +262,97 @@ def test_operator_abort_mid_run_holds_the_valve_within_one_period(rig):
     drv = core.drivers[-1]
     assert any(v != 0.0 for v in drv.spool_v[k - 50:k])
     assert all(v == 0.0 for v in drv.spool_v[k + 1:])
+
+
+# -- check, then write: on a tripping cycle the bad command never crosses the driver ---------
+
+BAD_V = 7.25  # a command no controller of this test computes by itself
+
+
+class LoggedDriver(FaultyDriver):
+    """Logs, in order, what crosses the driver boundary: ("read", seq), ("write", volts) and
+    ("mode", name).  A valve applies a written command on the next SYNC whatever mode change
+    follows the write on a real bus, so the order at this boundary is what matters."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.calls: list[tuple[str, object]] = []
+
+    def _open(self):
+        super()._open()
+        self.calls.clear()
+
+    def _read(self, timeout_s):
+        s = super()._read(timeout_s)
+        self.calls.append(("read", s.seq))
+        return s
+
+    def _write(self, valve_cmd_v):
+        self.calls.append(("write", valve_cmd_v))
+        super()._write(valve_cmd_v)
+
+    def _set_mode(self, mode):
+        self.calls.append(("mode", mode.value))
+        super()._set_mode(mode)
+
+
+class BadOnSeq:
+    """The real controller, except on the cycle of sample ``seq``: it then returns BAD_V
+    (``how="command"``) or raises (``how="raise"``)."""
+
+    def __init__(self, inner, driver_log: list, seq: int, how: str):
+        self._inner, self._log, self.seq, self.how = inner, driver_log, seq, how
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def step(self, d, a, p, ref_scale=1.0):
+        u = self._inner.step(d, a, p, ref_scale)
+        reads = [v for kind, v in self._log() if kind == "read"]
+        if reads and reads[-1] == self.seq:
+            if self.how == "raise":
+                raise FloatingPointError("controller blew up")
+            return BAD_V
+        return u
+
+
+@pytest.mark.parametrize("fault,how,cause", [
+    ("nan_acc", "command", "sensor_nan"),   # the sensor check trips on this cycle's sample
+    ("stale", "command", "stale"),          # ... or the stale count reaches its limit
+    (None, "raise", "loop_error"),          # the controller itself fails on this cycle
+])
+def test_a_tripping_cycle_never_writes_its_command(tmp_path, logs, fault, how, cause):
+    seq = 1200
+    holder: list[LoggedDriver] = []
+
+    def drivers(cfg, plant, mass_kg):
+        d = LoggedDriver(cfg.loop.rate_hz, mass_kg, seed=5, params=plant, fault=fault,
+                         from_seq=seq)
+        holder.append(d)
+        return d
+
+    def controllers(kind, dt_s, **kw):
+        from controller.api import build_controller
+
+        return BadOnSeq(build_controller(kind, dt_s, **kw), lambda: holder[-1].calls, seq, how)
+
+    cfg = parse_config({"loop": {"clock": "lockstep"}, "safety": {"stale_timeout_s": 0.004},
+                        "recording": {"dir": str(tmp_path), "post_trip_s": 0.1}})
+    core = ServiceCore(cfg, driver_factory=drivers, controller_factory=controllers).start()
+    try:
+        result, _rec = run(core, burst(3.0))
+    finally:
+        core.close()
+    assert result["end_reason"] == f"interlock:{cause}"
+    calls = holder[-1].calls
+    reads = [i for i, c in enumerate(calls) if c == ("read", seq)]
+    # A stale sample repeats its seq: the controller returns BAD_V on every repeat and the
+    # 4th repeat (stale_timeout_s = 4 periods) trips; the earlier repeats' commands may pass
+    # (nothing is known yet).  Otherwise the trip comes on the first read of ``seq``.
+    i = reads[4] if fault == "stale" else reads[0]
+    j = next((k for k in range(i + 1, len(calls)) if calls[k][0] == "read"), len(calls))
+    tripping = calls[i + 1:j]
+    assert ("write", BAD_V) not in tripping
+    assert tripping and tripping[0] == ("mode", "hold"), tripping
+    # and nothing but the hold set-point is ever written again
+    assert all(v == 0.0 for kind, v in calls[i:] if kind == "write")

@@ -61,25 +61,40 @@ def burst(n: int) -> np.ndarray:
     return 0.3 * np.sin(2 * np.pi * t) * np.minimum(t, 1.0)
 
 
-def test_a_streak_of_overruns_trips_the_interlock(tmp_path):
+def run_to_end(core, n: int) -> dict:
+    core.handle("load", {"desired_acc_m_s2": burst(n)})
+    core.handle("arm")
+    n0 = core.runs_completed
+    core.handle("start")
+    return core.wait_run_finished(n0, timeout_s=30)
+
+
+def paced_drivers(cfg, plant, mass):
+    return PacedDriver(cfg.loop.rate_hz, mass, seed=1, params=plant)
+
+
+@pytest.mark.parametrize("clock", ["timer", "driver"])
+def test_a_streak_of_overruns_trips_the_interlock(tmp_path, clock):
+    # The timer loop misses deadlines; a driver-paced loop (DAQ, CAN) misses the samples the
+    # hardware took while the cycle stalled.  Either way the streak is counted and trips.
     def factory(kind, dt_s, **kw):
         return SlowController(build_controller(kind, dt_s, **kw), 0.0025, from_k=300)
 
+    paced = clock == "driver"
     with structlog.testing.capture_logs():
-        core = make_core(tmp_path, factory=factory, max_consecutive_overruns=5)
+        core = make_core(tmp_path, clock=clock, factory=factory, max_consecutive_overruns=5,
+                         driver_factory=paced_drivers if paced else None,
+                         read_timeout_s=0.2 if paced else 0.0)
         try:
-            core.handle("load", {"desired_acc_m_s2": burst(3000)})
-            core.handle("arm")
-            n0 = core.runs_completed
-            core.handle("start")
-            result = core.wait_run_finished(n0, timeout_s=30)
+            result = run_to_end(core, 3000)
             timing = core.loop.timing
         finally:
             core.close()
     assert result["end_reason"] == "interlock:overrun"
     assert timing.worst_consecutive_overruns >= 5
-    # each 2.5 ms cycle misses at least two 1 ms deadlines, and they are skipped, not caught up
-    assert timing.overruns >= 10
+    # each 2.5 ms cycle misses at least two 1 ms deadlines, and they are skipped, not caught
+    # up; a paced loop counts at least one per stalled cycle
+    assert timing.overruns >= (5 if paced else 10)
     rec = read_recording(result["recording"])
     k = np.flatnonzero(rec["state"] == rec["attrs"]["state_codes"]["FAULT"])[0]
     assert rec["cycle"][k] >= 300 + 4
@@ -93,11 +108,7 @@ def test_missed_deadlines_are_skipped_not_caught_up(tmp_path):
     with structlog.testing.capture_logs():
         core = make_core(tmp_path, factory=factory, max_consecutive_overruns=1000)
         try:
-            core.handle("load", {"desired_acc_m_s2": burst(1500)})
-            core.handle("arm")
-            n0 = core.runs_completed
-            core.handle("start")
-            result = core.wait_run_finished(n0, timeout_s=30)
+            result = run_to_end(core, 1500)
         finally:
             core.close()
     assert result["end_reason"] == "completed"
@@ -152,20 +163,13 @@ class PacedDriver(InProcessDriver):
 
 
 def test_driver_paced_clock_runs_on_the_drivers_samples(tmp_path):
-    def drivers(cfg, plant, mass):
-        return PacedDriver(cfg.loop.rate_hz, mass, seed=1, params=plant)
-
     with structlog.testing.capture_logs():
         # Generous timeout and overrun streak: this test is about pacing, and the ticker is
         # an ordinary thread on a shared host.
-        core = make_core(tmp_path, clock="driver", driver_factory=drivers, read_timeout_s=0.2,
-                         max_consecutive_overruns=1000)
+        core = make_core(tmp_path, clock="driver", driver_factory=paced_drivers,
+                         read_timeout_s=0.2, max_consecutive_overruns=1000)
         try:
-            core.handle("load", {"desired_acc_m_s2": burst(1000)})
-            core.handle("arm")
-            n0 = core.runs_completed
-            core.handle("start")
-            result = core.wait_run_finished(n0, timeout_s=30)
+            result = run_to_end(core, 1000)
             st = core.status()
         finally:
             core.close()
@@ -195,3 +199,21 @@ def test_clock_and_driver_must_agree(tmp_path):
 
     with pytest.raises(ConfigError, match="loop.clock"):
         ServiceCore(parse_config({"loop": {"clock": "driver"}}))
+
+
+def test_the_overrun_streak_restarts_after_a_cycle_on_time(tmp_path):
+    # Every other cycle stalls 2.5 ms: many overruns, never two in a row, so never a streak
+    # of six (an on-time cycle in between restarts the count).
+    def factory(kind, dt_s, **kw):
+        return SlowController(build_controller(kind, dt_s, **kw), 0.0025, from_k=300, every=2)
+
+    with structlog.testing.capture_logs():
+        core = make_core(tmp_path, factory=factory, max_consecutive_overruns=6)
+        try:
+            result = run_to_end(core, 800)
+            timing = core.loop.timing
+        finally:
+            core.close()
+    assert result["end_reason"] == "completed", result
+    assert timing.overruns >= 2 * 200  # each stall misses at least two 1 ms deadlines
+    assert timing.worst_consecutive_overruns < 6

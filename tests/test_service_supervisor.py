@@ -211,3 +211,106 @@ def test_step_allocates_no_trip_in_normal_operation():
     for _ in range(500):
         st.step(u=1.0, a_ref=0.0)
     assert sup.trips == []
+
+
+# -- counters that must restart: short, separate losses never add up to a trip ---------------
+
+@pytest.mark.parametrize("how", ["same_seq", "same_time", "no_sample"])
+def test_stale_counter_restarts_after_every_fresh_sample(how):
+    L = limits(stale_timeout_s=0.004)
+    sup = Supervisor(L)
+    st = Stream(sup)
+    st.step()
+    # 50 losses of stale_cycles - 1 samples each, every one followed by a fresh sample: 150
+    # stale cycles in all, none of them long enough to be a stale sensor.
+    for _ in range(50):
+        last = st.sample()
+        assert sup.step(last, 0.0, 0.0, True) is Tier.NONE
+        st.k += 1
+        for _ in range(L.stale_cycles - 1):
+            if how == "no_sample":
+                s = None
+            elif how == "same_seq":
+                s = Sample(last.t_s + 0.5, 0.0, 0.0, 0.0, Valid.ALL, last.seq)
+            else:
+                s = Sample(last.t_s, 0.0, 0.0, 0.0, Valid.ALL, last.seq + 7)
+            assert sup.step(s, 0.0, 0.0, True) is Tier.NONE
+    assert sup.latched == 0 and not sup.trips
+    # ... while one loss a cycle longer still trips
+    st.step()
+    tiers = [sup.step(None, 0.0, 0.0, True) for _ in range(L.stale_cycles)]
+    assert tiers[-1] is Tier.INTERLOCK and sup.trips[-1].cause == "stale"
+
+
+def test_saturation_counter_restarts_when_the_command_leaves_the_limit():
+    L = limits(valve_saturation_s=0.01)
+    sup = Supervisor(L)
+    st = Stream(sup)
+    for _ in range(30):
+        for _ in range(L.valve_saturation_cycles - 1):
+            assert st.step(u=10.0) is Tier.NONE
+        assert st.step(u=1.0) is Tier.NONE
+    assert not sup.trips
+
+
+CHANNELS = ("disp_m", "acc_m_s2", "dp_pa")
+
+
+class Frozen:
+    """A moving table (all three channels changing every sample) on which the channels named
+    in ``frozen`` repeat their last value exactly, as a dead converter does."""
+
+    SCALE = {"disp_m": 1e-4, "acc_m_s2": 0.5, "dp_pa": 2e5}
+
+    def __init__(self, sup: Supervisor):
+        self.sup, self.k = sup, 0
+        self.held = {c: 0.0 for c in CHANNELS}
+
+    def step(self, frozen=(), u=3.0) -> Tier:
+        vals = {}
+        for c in CHANNELS:
+            if c not in frozen:
+                self.held[c] = self.SCALE[c] * math.sin(0.37 * self.k + CHANNELS.index(c))
+            vals[c] = self.held[c]
+        s = Sample(self.k * DT, vals["disp_m"], vals["acc_m_s2"], vals["dp_pa"], Valid.ALL, self.k)
+        self.k += 1
+        return self.sup.step(s, u, 0.0, True)
+
+
+@pytest.mark.parametrize("channel", CHANNELS)
+def test_each_frozen_channel_trips_the_stuck_check_on_its_own(channel):
+    L = limits(stuck_time_s=0.02)
+    sup = Supervisor(L)
+    fr = Frozen(sup)
+    for _ in range(10):
+        assert fr.step() is Tier.NONE
+    # every frozen sample repeats the one before: the stuck_cycles-th repeat trips
+    tiers = [fr.step(frozen=(channel,)) for _ in range(L.stuck_cycles)]
+    assert tiers[-1] is Tier.INTERLOCK and set(tiers[:-1]) == {Tier.NONE}
+    assert sup.trips[-1].cause == "stuck"
+
+
+@pytest.mark.parametrize("channel", CHANNELS)
+def test_stuck_counter_restarts_per_channel_when_it_moves_again(channel):
+    L = limits(stuck_time_s=0.02)
+    sup = Supervisor(L)
+    fr = Frozen(sup)
+    fr.step()
+    for _ in range(20):
+        for _ in range(L.stuck_cycles - 1):  # one repeat short of a trip
+            assert fr.step(frozen=(channel,)) is Tier.NONE
+        assert fr.step() is Tier.NONE
+    assert not sup.trips
+
+
+def test_stuck_counters_are_separate_per_channel():
+    # Three channels each frozen for one short of the limit, one after the other: no channel
+    # was stuck long enough, so a counter shared between channels would be a false interlock.
+    L = limits(stuck_time_s=0.02)
+    sup = Supervisor(L)
+    fr = Frozen(sup)
+    fr.step()
+    for channel in CHANNELS * 5:
+        for _ in range(L.stuck_cycles - 1):
+            assert fr.step(frozen=(channel,)) is Tier.NONE
+    assert not sup.trips
