@@ -1,8 +1,9 @@
 """In-process simulated driver: the plant model behind the driver interface, in lockstep.
 
-Every ``read`` is one SYNC: the plant advances one period with the command that was active,
-the command written after the previous sample becomes active (a synchronous RPDO is applied
-on the next SYNC, CiA 301), and the sensors are sampled.  Values cross
+Every ``read`` is one SYNC, in the order :class:`plant_sim.sync.SyncStep` writes down once
+for this driver and the HIL simulator: the plant advances one period with the command that
+was active, the command written after the previous sample becomes active (a synchronous
+RPDO is applied on the next SYNC, CiA 301), and the sensors are sampled.  Values cross
 :mod:`drivers.wire` exactly as they do on the CAN bus, so this driver and the HIL plant
 simulator give the controller the same numbers.
 
@@ -16,6 +17,7 @@ from drivers import wire
 from drivers.base import Driver, Sample, Valid, ValveMode
 from plant_sim.model import TablePlant
 from plant_sim.params import PlantParams, load_plant_params
+from plant_sim.sync import SyncStep
 
 
 class InProcessDriver(Driver):
@@ -30,16 +32,20 @@ class InProcessDriver(Driver):
         self.params = params or load_plant_params()
         self.plant = TablePlant(self.params, specimen_mass_kg, control_rate_hz=rate_hz, seed=seed)
         self.hold_setpoint_v = hold_setpoint_v
+        self.sync = SyncStep(self.plant)
         self._pending_v = 0.0
-        self._active_v = 0.0
-        self._first = True
         self._seq = 0
 
     def _open(self) -> None:
         self.plant.reset()
-        self._pending_v = self._active_v = 0.0
-        self._first = True
+        self.sync.reset()
+        self._pending_v = 0.0
         self._seq = 0
+
+    @property
+    def _active_v(self) -> float:
+        """The command the spool follows this period."""
+        return self.sync.active_v
 
     def _close(self) -> None:
         pass
@@ -50,14 +56,7 @@ class InProcessDriver(Driver):
         return wire.roundtrip_valve(self.hold_setpoint_v)
 
     def _read(self, timeout_s: float | None) -> Sample:
-        if self._first:
-            self._first = False
-            raw = self.plant.sample()
-        else:
-            raw = self.plant.advance_and_sample(self._active_v)
-        # The RPDO written after the previous sample takes effect from this SYNC on.
-        self._active_v = self._spool_command()
-        d, a, p = wire.roundtrip_sample(*raw)
+        d, a, p = wire.roundtrip_sample(*self.sync(self._spool_command))
         s = Sample(self.plant.t_s, d, a, p, Valid.ALL, self._seq)
         self._seq += 1
         return s

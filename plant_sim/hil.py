@@ -5,7 +5,8 @@ node 1, CiA 404 LVDT node 2 and accelerometer node 3 by default) around
 :class:`plant_sim.model.TablePlant`.
 
 Per SYNC, in **lockstep** mode (one period per SYNC; deterministic, as fast as the transport
-allows), exactly the order of :class:`drivers.sim.InProcessDriver`:
+allows), exactly the order of :class:`drivers.sim.InProcessDriver` (both run
+:class:`plant_sim.sync.SyncStep`):
 
 1. advance the plant one period with the active spool command (not on the first SYNC);
 2. run the valve state machine on the latest RPDO and make the command active: the RPDO
@@ -57,6 +58,7 @@ from plant_sim import faults as F
 from plant_sim.model import D_T, V_T, X_Q, TablePlant
 from plant_sim.nodes import SensorNode, Transmitter, ValveNode
 from plant_sim.params import load_plant_params
+from plant_sim.sync import SyncStep
 
 _log = logging.getLogger(__name__)
 
@@ -156,8 +158,7 @@ class HilSimulator(Transmitter):
         self.bus_off = False
         self._stop = threading.Event()
         self._session = False
-        self._first = True
-        self._active_v = 0.0
+        self._sync = SyncStep(plant)
         self._sync_count = 0
         self._sync_counter_last = 0
         self._t_session = 0.0
@@ -270,14 +271,17 @@ class HilSimulator(Transmitter):
         free_running = self.mode == "lockstep"
         for _ in range(n):
             if free_running:
-                self._active_v = wire.decode_valve(self.valve.valve_command_counts())
-            self.plant.advance(self._active_v)
+                self._sync.active_v = self._latch_valve_command()
+            self.plant.advance(self._sync.active_v)
             self.counters["ticks"] += 1
         if free_running:
             d, a, _ = self.plant.sample()
             self.lvdt.sample(d)
             self.accel.sample(a)
         self._next_tick += self.period_s * (1 + int(late / self.period_s))
+
+    def _latch_valve_command(self) -> float:
+        return wire.decode_valve(self.valve.valve_command_counts())
 
     # -- frames --------------------------------------------------------------------------
     def _on_nmt(self, msg) -> None:
@@ -303,8 +307,7 @@ class HilSimulator(Transmitter):
         self.bus_off = False
         self.schedule.restart()
         self._session = True
-        self._first = True
-        self._active_v = 0.0
+        self._sync.reset()
         self._sync_count = 0
         self._t_session = now
         self._free_run_until = 0.0
@@ -326,12 +329,7 @@ class HilSimulator(Transmitter):
         if self._free_run_until and self.mode == "lockstep":
             return  # the master was lost: time is the simulator's own until a new NMT start
         plant = self.plant
-        if self.mode == "lockstep":
-            if not self._first:
-                plant.advance(self._active_v)
-            self._first = False
-        self._active_v = wire.decode_valve(self.valve.valve_command_counts())
-        d, a, p = plant.sample()
+        d, a, p = self._sync(self._latch_valve_command, advance=self.mode == "lockstep")
         self._sync_count += 1
         if self.schedule.specs:
             for spec in self.schedule.due(self._sync_count, time.monotonic() - self._t_session):

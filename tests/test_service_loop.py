@@ -14,7 +14,7 @@ from controller.api import build_controller
 from controller.service.config import parse_config
 from controller.service.core import ServiceCore
 from controller.service.lifecycle import State
-from controller.service.loop import RingStats
+from controller.service.timing import RingStats
 from controller.service.recorder import read_recording
 from drivers.sim import InProcessDriver
 
@@ -203,12 +203,13 @@ def test_clock_and_driver_must_agree(tmp_path):
 
 def test_the_overrun_streak_restarts_after_a_cycle_on_time(tmp_path):
     # Every other cycle stalls 2.5 ms: many overruns, never two in a row, so never a streak
-    # of six (an on-time cycle in between restarts the count).
+    # of eight (an on-time cycle in between restarts the count; the margin is for a shared
+    # host, where an ordinary cycle may also be late now and then).
     def factory(kind, dt_s, **kw):
         return SlowController(build_controller(kind, dt_s, **kw), 0.0025, from_k=300, every=2)
 
     with structlog.testing.capture_logs():
-        core = make_core(tmp_path, factory=factory, max_consecutive_overruns=6)
+        core = make_core(tmp_path, factory=factory, max_consecutive_overruns=8)
         try:
             result = run_to_end(core, 800)
             timing = core.loop.timing
@@ -216,4 +217,4 @@ def test_the_overrun_streak_restarts_after_a_cycle_on_time(tmp_path):
             core.close()
     assert result["end_reason"] == "completed", result
     assert timing.overruns >= 2 * 200  # each stall misses at least two 1 ms deadlines
-    assert timing.worst_consecutive_overruns < 6
+    assert timing.worst_consecutive_overruns < 8

@@ -47,10 +47,12 @@ import structlog
 from controller.service.config import CONTROLLER_KINDS, ConfigError, ServiceConfig, to_dict
 from controller.service.lifecycle import (MOVING, STATE_CODES, IllegalTransition, State,
                                           check_command)
+from controller.service.clocks import ClockMismatch
 from controller.service.loop import ControlLoop, Refused, Run, Swap
 from controller.service.recorder import (Recording, RecordingError, VALVE_MODE_CODES,
                                          git_revision, recording_path)
-from controller.service.supervisor import Cause, SafetyLimits, Supervisor, cause_names
+from controller.service.supervisor import (Cause, SafetyActions, SafetyLimits, Supervisor,
+                                           cause_names)
 
 log = structlog.get_logger("controller.service")
 
@@ -484,14 +486,10 @@ class ServiceCore:
             raise ConfigError("safety", str(exc)) from None
 
     def _check_clock(self, driver: Any) -> None:
-        clock = self.config.loop.clock
-        if clock == "lockstep" and not getattr(driver, "lockstep", False):
-            raise ConfigError("loop.clock", f"lockstep needs a lockstep driver; "
-                                            f"{type(driver).__name__} is not")
-        if clock == "driver" and (not getattr(driver, "paces_loop", False)
-                                  or getattr(driver, "lockstep", False)):
-            raise ConfigError("loop.clock", f"clock = \"driver\" needs a driver whose read waits "
-                                            f"for the hardware; {type(driver).__name__} does not")
+        try:
+            self.loop.clock.check_driver(driver)
+        except ClockMismatch as exc:
+            raise ConfigError("loop.clock", str(exc)) from None
 
     def _new_controller(self, kind: str, desired: np.ndarray) -> Any:
         try:
@@ -569,14 +567,11 @@ class ServiceCore:
             raise CommandError("recording_failed", str(exc)) from None
 
     def _emergency_valve_safe(self) -> None:
-        """Valve safe from the caller's thread: only when the loop cannot do it."""
-        try:
-            if self.config.safety.interlock_action == "disable":
-                self.driver.disable()
-            else:
-                self.driver.hold()
-        except Exception as exc:
-            log.error("emergency_valve_failed", message=str(exc))
+        """Valve safe and hydraulics off from the caller's thread: only when the loop cannot
+        do it (the safety module's interlock action, the same the loop takes)."""
+        SafetyActions(self.config.safety.interlock_action,
+                      lambda ev: log.error(ev["event"], message=ev["message"])
+                      ).make_safe(self.driver)
         log.warning("emergency_valve_safe", state=self.state.value)
 
     def _uptime(self) -> float:
@@ -596,7 +591,7 @@ class ServiceCore:
             try:
                 kind = item[0]
                 if kind == "telemetry":
-                    self._publish_telemetry(item[1])
+                    self._publish_telemetry()
                 elif kind == "event":
                     self._log_event(item[1])
                     self._publish_event(item[1])
@@ -622,20 +617,12 @@ class ServiceCore:
         if cb is not None:
             cb(dict(ev))
 
-    def _publish_telemetry(self, t: tuple) -> None:
+    def _publish_telemetry(self) -> None:
+        frames = self.loop.telemetry.frames()  # typed frames from the loop's ring
         cb = self.on_telemetry
-        if cb is None:
-            return
-        (t_s, state, d, a, p, u, a_ref, scale, flags, latched, v, k, n, overruns, cycle,
-         signals) = t
-        sig = signals or {}
-        cb({"t_s": t_s, "state": state, "k": k, "n_samples": n, "acc_des_m_s2": a_ref,
-            "acc_meas_m_s2": a, "disp_m": d, "dp_pa": p, "valve_cmd_v": u,
-            "disp_ref_m": sig.get("r_d_m", math.nan),
-            "gains": {g: sig[g] for g in ("kp_disp_1_s2", "kp_vel_1_s", "ku") if g in sig},
-            "signals": sig, "ref_scale": scale, "velocity_m_s": v,
-            "safety_flags": cause_names(flags), "safety_latched": cause_names(latched),
-            "overruns": overruns, "cycle": cycle})
+        if cb is not None:
+            for frame in frames:
+                cb(frame.to_message())
 
     def _close_run(self, run: Run, ev: dict) -> None:
         rec = run.recording

@@ -130,6 +130,8 @@ class Recording:
         self.handover_s = flush_interval_s / 2.0
         self.block_rows = max(16, int(rate_hz * self.handover_s))
         self.rows_written = 0
+        #: Blocks allocated because the pool was empty (the writer fell behind).
+        self.overflow_blocks = 0
         self.error: str | None = None
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._free: queue.SimpleQueue = queue.SimpleQueue()
@@ -188,6 +190,16 @@ class Recording:
             return self._free.get_nowait()
         except queue.Empty:
             return np.empty((self.block_rows, self.n_cols))
+
+    def take_block_checked(self, wait_s: float = 0.0) -> tuple[np.ndarray, bool]:
+        """:meth:`take_block` and whether it came from the pool (False: the writer is a whole
+        pool behind; the block is new, nothing is lost, and the loop should stop the run).
+        ``wait_s`` > 0 first waits that long for the writer (simulated time can wait)."""
+        try:
+            return (self._free.get(timeout=wait_s) if wait_s > 0 else self._free.get_nowait()), True
+        except queue.Empty:
+            self.overflow_blocks += 1
+            return np.empty((self.block_rows, self.n_cols)), False
 
     def submit(self, block: np.ndarray, n_rows: int) -> None:
         """Hand the first ``n_rows`` of ``block`` to the writer.  Real-time path."""

@@ -1,16 +1,23 @@
-"""Safety supervisor, independent of the control algorithm.
+"""Safety: the supervisor's rules and the actions they trigger, in one module.
 
-A pure object: stepped once per cycle with the sample, the command the controller just
-computed and the reference it was tracking, it returns the action the loop must take.  It
-never reads a clock, a file or the controller's internals, so it can be tested sample by
-sample and cannot be weakened by a controller bug.
+The rules (:class:`Supervisor`) are a pure object: stepped once per cycle with the sample,
+the command the controller just computed and the reference it was tracking, it returns the
+tier the loop must act on.  It never reads a clock, a file or the controller's internals, so
+it can be tested sample by sample and cannot be weakened by a controller bug.
+
+The actions (:class:`SafetyActions`, :class:`StopRamp`) are the only code that puts the
+valve safe, switches the hydraulics off or on, and ramps the reference down; the loop, and
+the service when the loop cannot act, call them.  The loop's order within a cycle is part
+of the contract: the sample is judged *before* the cycle's command is written, and on an
+interlock the command is never written (the valve is made safe instead).
 
 Two tiers (:class:`Tier`):
 
 * PROGRAM_STOP: the loop ramps ``ref_scale`` to zero over ``safety.stop_ramp_s``, keeps
   controlling at zero reference, then puts the valve in HOLD.  For conditions where
   controlled motion is still the safest way down: acceleration or force over the limit,
-  valve saturated too long, tracking error too large, operator heartbeat lost.
+  valve saturated too long, tracking error too large, operator heartbeat lost, recording
+  writer a whole block pool behind (no sample is lost; the run stops before memory grows).
 * INTERLOCK: the valve goes to HOLD (or DISABLED, ``safety.interlock_action``) within one
   period and the hydraulics-off output is raised.  For conditions where the controller can
   no longer be trusted or the table is about to leave its stroke: stroke prediction,
@@ -32,7 +39,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -65,6 +72,7 @@ class Cause(enum.IntFlag):
     OPERATOR_ABORT = 1 << 13   # the operator pressed abort
     HEARTBEAT = 1 << 14        # the operator console went silent (if configured)
     LOOP_ERROR = 1 << 15       # an unexpected exception inside the loop
+    RECORDER = 1 << 16         # the recording writer fell a whole block pool behind
 
 
 TIER_OF: dict[Cause, Tier] = {
@@ -84,11 +92,12 @@ TIER_OF: dict[Cause, Tier] = {
     Cause.OPERATOR_ABORT: Tier.INTERLOCK,
     Cause.HEARTBEAT: Tier.PROGRAM_STOP,
     Cause.LOOP_ERROR: Tier.INTERLOCK,
+    Cause.RECORDER: Tier.PROGRAM_STOP,
 }
 
 #: Causes that are events, not conditions: gone as soon as the operator resets.
 EVENT_CAUSES = (Cause.OVERRUN | Cause.DRIVER | Cause.OPERATOR_ABORT | Cause.HEARTBEAT
-                | Cause.LOOP_ERROR | Cause.TRACKING | Cause.VALVE_SATURATION | Cause.STUCK)
+                | Cause.LOOP_ERROR | Cause.RECORDER | Cause.TRACKING | Cause.VALVE_SATURATION | Cause.STUCK)
 
 
 def cause_names(flags: int) -> list[str]:
@@ -392,5 +401,89 @@ _MESSAGES = {
 }
 
 
+# -- the actions ---------------------------------------------------------------------------
+
+INTERLOCK_ACTIONS = ("hold", "disable")
+
+
+class SafetyActions:
+    """What a tier does to the rig, through the :class:`drivers.base.Driver` contract.
+
+    ``report(event_dict)`` receives one event per action that failed (it must not block:
+    the loop passes its event emitter).  Every method may run in the loop thread; only
+    :meth:`make_safe` is also called from another thread, when the loop cannot act.
+    """
+
+    def __init__(self, interlock_action: str, report: Callable[[dict], None]):
+        if interlock_action not in INTERLOCK_ACTIONS:
+            raise ValueError(f"interlock_action must be one of {INTERLOCK_ACTIONS}, "
+                             f"got {interlock_action!r}")
+        self.interlock_action = interlock_action
+        self.report = report
+
+    def make_safe(self, driver: Any) -> None:
+        """INTERLOCK: valve to HOLD (or DISABLED); if that fails, DISABLED; then the
+        hydraulics off.  Never raises: every step is tried, failures are reported."""
+        try:
+            if self.interlock_action == "disable":
+                driver.disable()
+            else:
+                driver.hold()
+        except Exception as exc:
+            self.report({"event": "valve_hold_failed", "message": str(exc)})
+            try:
+                driver.disable()
+            except Exception as exc2:
+                self.report({"event": "valve_disable_failed", "message": str(exc2)})
+        try:
+            driver.set_hydraulics(False)
+        except Exception as exc:
+            self.report({"event": "hydraulics_off_failed", "message": str(exc)})
+
+    def hold(self, driver: Any) -> None:
+        """End of a program stop (the ramp has settled): valve to HOLD, hydraulics stay on."""
+        try:
+            driver.hold()
+        except Exception as exc:
+            self.report({"event": "valve_hold_failed", "message": str(exc)})
+
+    def restore(self, driver: Any) -> None:
+        """Operator reset after the causes are gone: hydraulics on, valve DISABLED (the
+        operator arms again).  Raises if the supply cannot be switched on."""
+        driver.set_hydraulics(True)
+        driver.disable()
+
+
+class StopRamp:
+    """PROGRAM_STOP: the reference scale ramps from where it is to zero over ``ramp_s``, the
+    controller keeps controlling at zero reference for ``settle_s``, then the valve holds.
+
+    :meth:`step` runs once per STOPPING cycle and returns True on the cycle the valve must
+    go to HOLD (the loop then calls :meth:`SafetyActions.hold`).
+    """
+
+    __slots__ = ("ramp_step", "settle_cycles", "ref_scale", "_settle_left")
+
+    def __init__(self, ramp_s: float, settle_s: float, rate_hz: float):
+        self.ramp_step = 1.0 / (ramp_s * rate_hz)
+        self.settle_cycles = int(round(settle_s * rate_hz))
+        self.ref_scale = 1.0
+        self._settle_left = 0
+
+    def begin(self, from_scale: float) -> None:
+        self.ref_scale = from_scale
+        self._settle_left = self.settle_cycles
+
+    def step(self) -> bool:
+        if self.ref_scale > 0.0:
+            r = self.ref_scale - self.ramp_step
+            self.ref_scale = r if r > 1e-12 else 0.0
+            return False
+        if self._settle_left > 0:
+            self._settle_left -= 1
+            return False
+        return True
+
+
 __all__ = ["Tier", "Cause", "TIER_OF", "EVENT_CAUSES", "SafetyLimits", "Trip", "Supervisor",
-           "cause_names"]
+           "cause_names", "SafetyActions", "StopRamp", "INTERLOCK_ACTIONS"]
