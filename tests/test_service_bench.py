@@ -40,6 +40,7 @@ def test_cyclictest_histogram_percentiles():
         bench.parse_cyclictest_histogram("# nothing\n")
 
 
+@pytest.mark.skipif(shutil.which("cyclictest") is None, reason="needs cyclictest (rt-tests)")
 def test_bench_writes_the_documented_keys(tmp_path):
     out = tmp_path / "bench.json"
     args = argparse.Namespace(out=str(out), seconds=1.0, rates="1000", priority=0, repeat=2,
@@ -48,10 +49,22 @@ def test_bench_writes_the_documented_keys(tmp_path):
     data = json.loads(out.read_text())
     row = data["rates"]["1000"]
     for key in ("wake_p50_us", "wake_p99_us", "wake_max_us", "compute_p99_us", "overruns",
-                "cycles", "ratio_p99"):
+                "cycles", "ratio_p99", "cyclictest_p99_us", "plant_step_p99_us",
+                "overruns_per_10k"):
         assert key in row
     assert row["cycles"] > 0 and row["state_during"] == "RUNNING" and row["slices"] == 2
-    if shutil.which("cyclictest"):
-        assert row["cyclictest_p99_us"] >= 0 and row["cyclictest_samples"] == 1000
-    else:
-        assert "cyclictest_error" in row
+    assert row["cyclictest_p99_us"] >= 0 and row["cyclictest_samples"] == 1000
+    # the cycle's own work and the in-process plant's step are reported apart
+    assert 0 < row["plant_step_p99_us"] <= row["cycle_compute_p99_us"]
+
+
+def test_without_cyclictest_the_bench_fails_with_one_line_and_writes_nothing(
+        tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    out = tmp_path / "bench.json"
+    args = argparse.Namespace(out=str(out), seconds=1.0, rates="1000", priority=0, repeat=1,
+                              controller="mrac+tvc", mass_kg=0.0, cpu=None, record=False)
+    assert bench.run(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cyclictest not found" in err[0] and "rt-tests" in err[0]
+    assert not out.exists()

@@ -173,11 +173,14 @@ class ControlLoop(RequestHandling):
                 continue
             wake = clock.wait()
             self._poll()
+            r0 = mono()
             sample, err = self._read()
+            read_ns = mono() - r0
             wake = clock.sampled(wake)
             self._body(sample, err, wake)
             end = mono()
-            self._account(wake - clock.prev_wake_ns, clock.latency_ns(wake), end - wake)
+            self._account(wake - clock.prev_wake_ns, clock.latency_ns(wake), end - wake,
+                          0 if clock.paced_by_read else read_ns)
             missed = clock.finish(wake, end)
             if missed:
                 self._overrun(missed)
@@ -277,12 +280,13 @@ class ControlLoop(RequestHandling):
             if self._post_trip_left < 0:
                 self._finish_pending = True
 
-    def _account(self, period_ns: int, latency_ns: int, compute_ns: int) -> None:
+    def _account(self, period_ns: int, latency_ns: int, compute_ns: int, read_ns: int) -> None:
         t = self.timing
         t.cycles += 1
         t.period.add(period_ns)
         t.wake_latency.add(latency_ns)
         t.compute.add(compute_ns)
+        t.read.add(read_ns)
         self.rows.timing(period_ns, latency_ns, compute_ns)
 
     def _overrun(self, missed: int) -> None:

@@ -55,12 +55,15 @@ class RingStats:
 
 
 class LoopTiming:
-    """Timing of the loop: period, wake latency and compute time rings, overrun counters."""
+    """Timing of the loop: period, wake latency, compute and driver-read rings, overrun counters."""
 
     def __init__(self, window: int):
         self.period = RingStats(window)
         self.wake_latency = RingStats(window)
         self.compute = RingStats(window)
+        #: The driver read inside the compute time (the in-process plant's step, a bus
+        #: exchange); 0 when the read is the wait for the sample (driver-paced clock).
+        self.read = RingStats(window)
         self.overruns = 0
         self.consecutive_overruns = 0
         self.worst_consecutive_overruns = 0
@@ -79,14 +82,15 @@ class LoopTiming:
         self.consecutive_overruns = 0
 
     def clear(self) -> None:
-        for r in (self.period, self.wake_latency, self.compute):
+        for r in (self.period, self.wake_latency, self.compute, self.read):
             r.clear()
         self.overruns = self.consecutive_overruns = self.worst_consecutive_overruns = 0
         self.cycles = 0
 
     def summary(self) -> dict[str, Any]:
         return {"period": self.period.summary(), "wake_latency": self.wake_latency.summary(),
-                "compute": self.compute.summary(), "overruns": self.overruns,
+                "compute": self.compute.summary(), "read": self.read.summary(),
+                "overruns": self.overruns,
                 "consecutive_overruns": self.consecutive_overruns,
                 "worst_consecutive_overruns": self.worst_consecutive_overruns,
                 "cycles": self.cycles}
