@@ -16,8 +16,10 @@ import math
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from controller.service.recorder import COL, N_BASE, VALVE_MODE_CODES, Recording
+from controller.service.supervisor import S_FLAGS, S_STOP, S_VEL
 
 # Block columns, bound once (rows are written by index).
 _C_T, _C_WALL, _C_CYC, _C_DES, _C_SCALE, _C_U = (COL[n] for n in (
@@ -27,6 +29,36 @@ _C_STATE, _C_FLAGS, _C_LATCH, _C_VMODE, _C_HYD = (COL[n] for n in (
     "state", "safety_flags", "safety_latched", "valve_mode", "hydraulics_off"))
 _C_VEL, _C_STOP, _C_PER, _C_LAT, _C_CMP = (COL[n] for n in (
     "velocity_est_m_s", "predicted_stop_m", "period_us", "wake_latency_us", "compute_us"))
+
+
+@njit(cache=True)
+def _fill_row(row, sup_st, have, t_s, d, a, p, seq, valid, wall_s, row_no, a_ref, scale, u,
+              state_code, latched, valve_mode, hydraulics_off):
+    """One recording row from the cycle's values and the supervisor's state (compiled)."""
+    if have:
+        row[_C_T] = t_s
+        row[_C_D] = d
+        row[_C_A] = a
+        row[_C_P] = p
+        row[_C_SEQ] = seq
+        row[_C_VALID] = valid
+    else:
+        row[_C_T] = row[_C_D] = row[_C_A] = row[_C_P] = math.nan
+        row[_C_SEQ] = -1.0
+        row[_C_VALID] = 0.0
+    row[_C_WALL] = wall_s
+    row[_C_CYC] = row_no
+    row[_C_DES] = a_ref
+    row[_C_SCALE] = scale
+    row[_C_U] = u
+    row[_C_STATE] = state_code
+    row[_C_FLAGS] = sup_st[S_FLAGS]
+    row[_C_LATCH] = latched
+    row[_C_VMODE] = valve_mode
+    row[_C_HYD] = hydraulics_off
+    row[_C_VEL] = sup_st[S_VEL]
+    row[_C_STOP] = sup_st[S_STOP]
+    row[_C_PER] = row[_C_LAT] = row[_C_CMP] = 0.0
 
 
 class RowWriter:
@@ -70,30 +102,13 @@ class RowWriter:
             self.t0_ns = wall_ns
         row = blk[i]
         if s is not None:
-            row[_C_T] = s.t_s
-            row[_C_D] = s.disp_m
-            row[_C_A] = s.acc_m_s2
-            row[_C_P] = s.dp_pa
-            row[_C_SEQ] = s.seq
-            row[_C_VALID] = s.valid
+            _fill_row(row, sup.kernel_state, True, s.t_s, s.disp_m, s.acc_m_s2, s.dp_pa, s.seq, s.valid,
+                      wall_ns * 1e-9, row_no, a_ref, scale, u, state_code, sup.latched,
+                      VALVE_MODE_CODES[valve_mode], hydraulics_off)
         else:
-            row[_C_T] = math.nan
-            row[_C_D] = row[_C_A] = row[_C_P] = math.nan
-            row[_C_SEQ] = -1
-            row[_C_VALID] = 0
-        row[_C_WALL] = wall_ns * 1e-9
-        row[_C_CYC] = row_no
-        row[_C_DES] = a_ref
-        row[_C_SCALE] = scale
-        row[_C_U] = u
-        row[_C_STATE] = state_code
-        row[_C_FLAGS] = sup.flags
-        row[_C_LATCH] = sup.latched
-        row[_C_VMODE] = VALVE_MODE_CODES[valve_mode]
-        row[_C_HYD] = hydraulics_off
-        row[_C_VEL] = sup.velocity_m_s
-        row[_C_STOP] = sup.predicted_stop_m
-        row[_C_PER] = row[_C_LAT] = row[_C_CMP] = 0.0
+            _fill_row(row, sup.kernel_state, False, 0.0, 0.0, 0.0, 0.0, 0, 0, wall_ns * 1e-9, row_no,
+                      a_ref, scale, u, state_code, sup.latched, VALVE_MODE_CODES[valve_mode],
+                      hydraulics_off)
         controller.signals_into(row[N_BASE:])
         self.row_i = i
         self.i = i + 1

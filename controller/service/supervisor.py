@@ -42,6 +42,7 @@ from dataclasses import asdict, dataclass
 from typing import Any, Callable
 
 import numpy as np
+from numba import njit
 
 
 class Tier(enum.IntEnum):
@@ -192,6 +193,115 @@ class Trip:
         return asdict(self)
 
 
+# -- the rules, compiled ----------------------------------------------------------------------
+# The per-cycle checks run as one numba-compiled call over preallocated state (``st``), the
+# limits as a vector (``lim``) and the LVDT ring: nothing is allocated, no Python object is
+# touched.  Only a *new* trip returns to Python (to record its cause and values).
+
+(S_LAST_SEQ, S_HAVE_SEQ, S_LAST_T, S_STALE_N, S_SAT_N, S_STUCK0, S_STUCK1, S_STUCK2,
+ S_LAST0, S_LAST1, S_LAST2, S_RING_I, S_RING_N, S_MS_ERR, S_VEL, S_STOP, S_TRACK,
+ S_FLAGS) = range(18)
+N_STATE = 18
+(L_DT, L_STOP_WITHIN, L_BRAKE, L_LATENCY, L_VLIM, L_ALIM, L_FLIM, L_AREA, L_SAT_V,
+ L_SAT_CYC, L_TRACK, L_ALPHA, L_STALE_CYC, L_STUCK_CYC, L_STUCK_MIN, L_DISP_RANGE,
+ L_ACC_RANGE, L_DP_RANGE) = range(18)
+
+_STROKE, _VELOCITY, _ACCELERATION, _FORCE = (int(Cause.STROKE), int(Cause.VELOCITY),
+                                             int(Cause.ACCELERATION), int(Cause.FORCE))
+_SATURATION, _TRACKING, _STALE, _STUCK = (int(Cause.VALVE_SATURATION), int(Cause.TRACKING),
+                                          int(Cause.STALE), int(Cause.STUCK))
+_NAN, _INVALID, _RANGE = int(Cause.SENSOR_NAN), int(Cause.SENSOR_INVALID), int(Cause.SENSOR_RANGE)
+
+
+def _limits_vector(L: SafetyLimits) -> np.ndarray:
+    return np.array([L.dt_s, L.stop_within_m, L.brake_decel_m_s2, L.brake_latency_s,
+                     L.velocity_limit_m_s, L.accel_limit_m_s2, L.force_limit_n,
+                     L.piston_area_m2, L.valve_saturation_v, L.valve_saturation_cycles,
+                     L.tracking_rms_m_s2, L.tracking_alpha, L.stale_cycles, L.stuck_cycles,
+                     L.stuck_min_cmd_v, L.disp_range_m, L.acc_range_m_s2, L.dp_range_pa],
+                    dtype=np.float64)
+
+
+@njit(cache=True)
+def _check(st, lim, ring, have, t_s, seq, valid, d, a, p, u, a_ref, moving):
+    """The conditions holding this cycle (a Cause bit set); updates ``st`` in place."""
+    flags = 0
+    fresh = have
+    if have and ((st[S_HAVE_SEQ] != 0.0 and seq == st[S_LAST_SEQ]) or not t_s > st[S_LAST_T]):
+        fresh = False
+    if not fresh:
+        st[S_STALE_N] += 1.0
+        if st[S_STALE_N] >= lim[L_STALE_CYC]:
+            flags |= _STALE
+        # No new information on the other conditions: they keep their last value.
+        flags |= int(st[S_FLAGS]) & ~_STALE
+        st[S_FLAGS] = flags
+        return flags
+    st[S_STALE_N] = 0.0
+    st[S_LAST_SEQ] = seq
+    st[S_HAVE_SEQ] = 1.0
+    st[S_LAST_T] = t_s
+    if not (math.isfinite(d) and math.isfinite(a) and math.isfinite(p)):
+        flags |= _NAN
+    elif (valid & 7) != 7:
+        flags |= _INVALID
+    else:
+        if abs(d) >= lim[L_DISP_RANGE] or abs(a) >= lim[L_ACC_RANGE] or abs(p) >= lim[L_DP_RANGE]:
+            flags |= _RANGE
+        # Velocity from the LVDT over a short window: noise / (m dt) stays small, lag m dt / 2.
+        n = ring.shape[0]
+        i = int(st[S_RING_I])
+        ring[i] = d
+        st[S_RING_I] = (i + 1) % n
+        if st[S_RING_N] < n:
+            st[S_RING_N] += 1.0
+        m = int(st[S_RING_N]) - 1
+        v = (d - ring[(i - m + n) % n]) / (m * lim[L_DT]) if m > 0 else 0.0
+        speed = abs(v)
+        stop = d + math.copysign(speed * lim[L_LATENCY]
+                                 + speed * speed / (2.0 * lim[L_BRAKE]), v)
+        st[S_VEL] = v
+        st[S_STOP] = stop
+        if abs(stop) > lim[L_STOP_WITHIN] or abs(d) > lim[L_STOP_WITHIN]:
+            flags |= _STROKE
+        if speed > lim[L_VLIM]:
+            flags |= _VELOCITY
+        if abs(a) > lim[L_ALIM]:
+            flags |= _ACCELERATION
+        if abs(p) * lim[L_AREA] > lim[L_FLIM]:
+            flags |= _FORCE
+        if moving:
+            if abs(u) >= lim[L_SAT_V]:
+                st[S_SAT_N] += 1.0
+                if st[S_SAT_N] >= lim[L_SAT_CYC]:
+                    flags |= _SATURATION
+            else:
+                st[S_SAT_N] = 0.0
+            if lim[L_TRACK] > 0.0:
+                e = a_ref - a
+                st[S_MS_ERR] += lim[L_ALPHA] * (e * e - st[S_MS_ERR])
+                st[S_TRACK] = math.sqrt(st[S_MS_ERR])
+                if st[S_TRACK] > lim[L_TRACK]:
+                    flags |= _TRACKING
+            # A live sensor on a moving table never repeats exactly for long; a dead one
+            # does.  Each channel has its own count, restarted whenever it changes.
+            commanded = abs(u) >= lim[L_STUCK_MIN]
+            for j in range(3):
+                x = d if j == 0 else (a if j == 1 else p)
+                if commanded and x == st[S_LAST0 + j]:
+                    st[S_STUCK0 + j] += 1.0
+                    if st[S_STUCK0 + j] >= lim[L_STUCK_CYC]:
+                        flags |= _STUCK
+                else:
+                    st[S_STUCK0 + j] = 0.0
+                st[S_LAST0 + j] = x
+        else:
+            st[S_SAT_N] = 0.0
+            st[S_STUCK0] = st[S_STUCK1] = st[S_STUCK2] = 0.0
+    st[S_FLAGS] = flags
+    return flags
+
+
 class Supervisor:
     """Limits and sensor plausibility, stepped once per cycle.
 
@@ -203,6 +313,9 @@ class Supervisor:
 
     def __init__(self, limits: SafetyLimits):
         self.limits = limits
+        self._lim = _limits_vector(limits)
+        #: The compiled checks' state (S_* indices); the recording row reads it directly.
+        self.kernel_state = np.zeros(N_STATE)
         self._disp_ring = np.zeros(limits.velocity_window_cycles + 1)
         self.trips: list[Trip] = []
         self.latched = 0
@@ -212,19 +325,11 @@ class Supervisor:
     def reset(self, keep_latched: bool = True) -> None:
         """Forget the signal history (start of a run, re-opened plant); latches stay unless
         ``keep_latched`` is False."""
+        st = self.kernel_state
+        st[:] = 0.0
+        st[S_LAST_T] = -math.inf
+        st[S_LAST0:S_LAST2 + 1] = math.nan
         self.flags = 0
-        self.velocity_m_s = 0.0
-        self.predicted_stop_m = 0.0
-        self.tracking_rms_m_s2 = 0.0
-        self._ms_err = 0.0
-        self._ring_i = 0
-        self._ring_n = 0
-        self._last_seq = None
-        self._last_t_s = -math.inf
-        self._stale_n = 0
-        self._sat_n = 0
-        self._stuck_n = [0, 0, 0]
-        self._last_vals = [math.nan, math.nan, math.nan]
         self._cycle = 0
         if not keep_latched:
             self.latched = 0
@@ -232,14 +337,25 @@ class Supervisor:
     @property
     def last_t_s(self) -> float:
         """Time stamp of the last fresh sample [s] (-inf before the first)."""
-        return self._last_t_s
+        return float(self.kernel_state[S_LAST_T])
+
+    @property
+    def velocity_m_s(self) -> float:
+        return float(self.kernel_state[S_VEL])
+
+    @property
+    def predicted_stop_m(self) -> float:
+        return float(self.kernel_state[S_STOP])
+
+    @property
+    def tracking_rms_m_s2(self) -> float:
+        return float(self.kernel_state[S_TRACK])
 
     def begin_moving(self) -> None:
         """Start of a run: restart the command-related checks (saturation, tracking, stuck)."""
-        self._ms_err = 0.0
-        self.tracking_rms_m_s2 = 0.0
-        self._sat_n = 0
-        self._stuck_n = [0, 0, 0]
+        st = self.kernel_state
+        st[S_MS_ERR] = st[S_TRACK] = st[S_SAT_N] = 0.0
+        st[S_STUCK0] = st[S_STUCK1] = st[S_STUCK2] = 0.0
 
     def blocking_causes(self) -> int:
         """Causes that still hold now and so forbid a reset (conditions, not events)."""
@@ -263,98 +379,20 @@ class Supervisor:
         ``moving`` says the controller drives the valve (RUNNING / STOPPING), which enables
         the tracking, saturation and stuck checks.
         """
-        L = self.limits
         self._cycle += 1
-        flags = 0
-        t_s = self._last_t_s
-        fresh = sample is not None
-        if fresh:
+        if sample is None:
+            t_s = self.kernel_state[S_LAST_T]
+            flags = _check(self.kernel_state, self._lim, self._disp_ring, False, 0.0, 0.0, 7, 0.0,
+                           0.0, 0.0, valve_cmd_v, a_ref_m_s2, moving)
+        else:
             t_s = sample.t_s
-            if sample.seq == self._last_seq or not t_s > self._last_t_s:
-                fresh = False
-        if not fresh:
-            self._stale_n += 1
-            if self._stale_n >= L.stale_cycles:
-                flags |= Cause.STALE
-            # No new information on the other conditions: they keep their last value.
-            self.flags = flags | (self.flags & ~Cause.STALE)
-            return self._raise(self.flags, t_s, valve_cmd_v, a_ref_m_s2, sample)
-        self._stale_n = 0
-        self._last_seq = sample.seq
-        self._last_t_s = t_s
-        d, a, p = sample.disp_m, sample.acc_m_s2, sample.dp_pa
-        if not (math.isfinite(d) and math.isfinite(a) and math.isfinite(p)):
-            flags |= Cause.SENSOR_NAN
-        elif (sample.valid & 7) != 7:
-            flags |= Cause.SENSOR_INVALID
-        else:
-            if abs(d) >= L.disp_range_m or abs(a) >= L.acc_range_m_s2 or abs(p) >= L.dp_range_pa:
-                flags |= Cause.SENSOR_RANGE
-            flags |= self._motion_checks(d, a, p)
-            if moving:
-                flags |= self._command_checks(d, a, p, valve_cmd_v, a_ref_m_s2)
-            else:
-                self._sat_n = 0
-                self._stuck_n[0] = self._stuck_n[1] = self._stuck_n[2] = 0
+            flags = _check(self.kernel_state, self._lim, self._disp_ring, True, t_s, sample.seq,
+                           sample.valid, sample.disp_m, sample.acc_m_s2, sample.dp_pa,
+                           valve_cmd_v, a_ref_m_s2, moving)
         self.flags = flags
+        if not flags & ~self.latched:
+            return Tier.NONE
         return self._raise(flags, t_s, valve_cmd_v, a_ref_m_s2, sample)
-
-    def _motion_checks(self, d: float, a: float, p: float) -> int:
-        L = self.limits
-        flags = 0
-        ring = self._disp_ring
-        n = ring.shape[0]
-        i = self._ring_i
-        ring[i] = d
-        self._ring_i = (i + 1) % n
-        if self._ring_n < n:
-            self._ring_n += 1
-        m = self._ring_n - 1
-        # Velocity from the LVDT over a short window: noise / (m dt) stays small, lag m dt / 2.
-        v = (d - ring[(i - m) % n]) / (m * L.dt_s) if m > 0 else 0.0
-        self.velocity_m_s = v
-        speed = abs(v)
-        stop = d + math.copysign(speed * L.brake_latency_s
-                                 + speed * speed / (2.0 * L.brake_decel_m_s2), v)
-        self.predicted_stop_m = stop
-        if abs(stop) > L.stop_within_m or abs(d) > L.stop_within_m:
-            flags |= Cause.STROKE
-        if speed > L.velocity_limit_m_s:
-            flags |= Cause.VELOCITY
-        if abs(a) > L.accel_limit_m_s2:
-            flags |= Cause.ACCELERATION
-        if abs(p) * L.piston_area_m2 > L.force_limit_n:
-            flags |= Cause.FORCE
-        return flags
-
-    def _command_checks(self, d: float, a: float, p: float, u: float, a_ref: float) -> int:
-        L = self.limits
-        flags = 0
-        if abs(u) >= L.valve_saturation_v:
-            self._sat_n += 1
-            if self._sat_n >= L.valve_saturation_cycles:
-                flags |= Cause.VALVE_SATURATION
-        else:
-            self._sat_n = 0
-        if L.tracking_rms_m_s2 > 0.0:
-            e = a_ref - a
-            self._ms_err += L.tracking_alpha * (e * e - self._ms_err)
-            self.tracking_rms_m_s2 = math.sqrt(self._ms_err)
-            if self.tracking_rms_m_s2 > L.tracking_rms_m_s2:
-                flags |= Cause.TRACKING
-        # A live sensor on a moving table never repeats exactly for long; a dead one does.
-        commanded = abs(u) >= L.stuck_min_cmd_v
-        last = self._last_vals
-        stuck = self._stuck_n
-        for j, x in ((0, d), (1, a), (2, p)):
-            if commanded and x == last[j]:
-                stuck[j] += 1
-                if stuck[j] >= L.stuck_cycles:
-                    flags |= Cause.STUCK
-            else:
-                stuck[j] = 0
-            last[j] = x
-        return flags
 
     def _raise(self, flags: int, t_s: float, u: float, a_ref: float, sample: Any) -> Tier:
         new = flags & ~self.latched
@@ -370,7 +408,8 @@ class Supervisor:
     def _values(self, u: float, a_ref: float, sample: Any) -> dict:
         out = {"valve_cmd_v": u, "a_ref_m_s2": a_ref, "velocity_m_s": self.velocity_m_s,
                "predicted_stop_m": self.predicted_stop_m,
-               "tracking_rms_m_s2": self.tracking_rms_m_s2, "stale_cycles": self._stale_n}
+               "tracking_rms_m_s2": self.tracking_rms_m_s2,
+               "stale_cycles": float(self.kernel_state[S_STALE_N])}
         if sample is not None:
             out.update(disp_m=sample.disp_m, acc_m_s2=sample.acc_m_s2, dp_pa=sample.dp_pa,
                        seq=sample.seq, valid=sample.valid)
