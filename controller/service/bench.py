@@ -114,9 +114,14 @@ def measure_loop(rate_hz: int, seconds: float, priority: int, controller: str, m
             timing = core.loop.timing
             timing.clear()  # only RUNNING cycles count
             time.sleep(seconds)
-            out = {"wake_ns": timing.wake_latency.values_ns(), "compute_ns": timing.compute.values_ns(),
-                   "read_ns": timing.read.values_ns(),
-                   "period_ns": timing.period.values_ns(), "overruns": timing.overruns,
+            # The loop keeps cycling while the rings are copied: cut them to the cycles all
+            # of them hold (the window is longer than the run, so index i is cycle i in each).
+            rings = [r.values_ns() for r in (timing.wake_latency, timing.compute, timing.read,
+                                             timing.period)]
+            m = min(r.size for r in rings)
+            wake_ns, compute_ns, read_ns, period_ns = (r[:m] for r in rings)
+            out = {"wake_ns": wake_ns, "compute_ns": compute_ns, "read_ns": read_ns,
+                   "period_ns": period_ns, "overruns": timing.overruns,
                    "cycles": timing.cycles, "expected_cycles": n,
                    "telemetry_dropped": core.loop.telemetry.dropped,
                    "rt_warnings": list(core.loop.rt_warnings), "state_during": core.state.value}
