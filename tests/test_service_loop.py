@@ -50,6 +50,11 @@ class SlowController:
 
 
 def make_core(tmp_path, clock="timer", factory=None, driver_factory=None, **loop):
+    # Wall-clock loops run at a real-time priority where the host permits it, so the other
+    # work of a shared host does not add overruns of its own to the ones a test injects
+    # (without the permission the loop keeps the normal scheduler and says so).
+    if clock != "lockstep":
+        loop.setdefault("sched_fifo_priority", 10)
     cfg = parse_config({"loop": {"clock": clock, **loop},
                         "recording": {"dir": str(tmp_path), "post_trip_s": 0.0},
                         "safety": {"stop_settle_s": 0.0}})

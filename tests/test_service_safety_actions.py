@@ -8,7 +8,7 @@ import structlog
 from controller.service.config import parse_config
 from controller.service.core import ServiceCore
 from controller.service.supervisor import SafetyActions, StopRamp
-from drivers.base import DriverIOError, ValveMode
+from drivers.base import Driver, DriverIOError, ValveMode
 from drivers.sim import InProcessDriver
 
 
@@ -48,8 +48,12 @@ def test_make_safe_falls_back_to_disabled_and_still_switches_off():
     assert [e["event"] for e in events] == ["valve_hold_failed"]
 
 
+class NoHydraulicsOutput(InProcessDriver):
+    _set_hydraulics = Driver._set_hydraulics  # the contract's default: refuses to switch off
+
+
 def test_a_driver_without_a_hydraulics_output_is_reported_not_hidden():
-    d, events = InProcessDriver(1000.0), []
+    d, events = NoHydraulicsOutput(1000.0), []
     d.open()
     SafetyActions("disable", events.append).make_safe(d)
     assert d.mode is ValveMode.DISABLED
@@ -104,7 +108,9 @@ def test_a_writer_a_whole_pool_behind_stops_the_run_and_loses_no_row(tmp_path, m
         return blk, spare and calls["n"] < 3
 
     monkeypatch.setattr(Recording, "take_block_checked", behind_from_the_third)
-    cfg = parse_config({"loop": {"clock": "timer"}, "safety": {"stop_ramp_s": 0.2,
+    cfg = parse_config({"loop": {"clock": "timer", "sched_fifo_priority": 10,
+                                 "max_consecutive_overruns": 10**6},
+                        "safety": {"stop_ramp_s": 0.2,
                                                                "stop_settle_s": 0.0},
                         "recording": {"dir": str(tmp_path), "flush_interval_s": 0.2}})
     t = np.arange(5000) / 1000.0
