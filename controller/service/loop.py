@@ -10,7 +10,7 @@ How the loop waits is a clock policy object (:mod:`controller.service.clocks`: t
 driver-paced, lockstep); the body below is the same for all three.
 
 Operator commands reach the loop as :class:`~controller.service.mailbox.Request` objects,
-applied at the cycle boundary (:mod:`controller.service.mailbox`).  The loop never logs and
+applied at the cycle boundary; runs begin and end there too (:mod:`controller.service.mailbox`).  The loop never logs and
 never touches a file: it emits events into the core's outbox queue, publishes typed
 telemetry frames through a lock-free ring (:mod:`controller.service.telemetry`) and fills
 recording rows in preallocated blocks (:mod:`controller.service.recording_rows`).  Timing
@@ -19,10 +19,10 @@ figures live in fixed-size rings (:mod:`controller.service.timing`).
 
 from __future__ import annotations
 
+import queue
 import sys
 import threading
 import time
-import queue
 from typing import Any, Callable
 
 from controller.service.clocks import ClockPolicy, make_clock
@@ -365,50 +365,6 @@ class ControlLoop(RequestHandling):
     def _enter_stopping(self, from_scale: float, why: str = "end of motion") -> None:
         self.ramp.begin(from_scale)
         self._transition(State.STOPPING, why)
-
-    def _begin_run(self, run: Run) -> None:
-        if self.clock.simulated:
-            # The campaign starts from a fresh driver: plant at rest, noise from its seed.
-            self.driver.close()
-            self.driver.open()
-            self.supervisor.reset()
-            self.last_sample = None
-        self.supervisor.begin_moving()
-        self.driver.enable()
-        self.run = run
-        self._runs += 1
-        self.telemetry.new_run(self._runs, tuple(run.controller.SIGNALS))
-        run.trips0 = len(self.supervisor.trips)
-        run.start_cycle = self.cycle
-        self.ramp.ref_scale = 1.0
-        self._post_trip_left = -1
-        self.rows.begin(run.recording, time.monotonic_ns())
-        self._transition(State.RUNNING, "start", run_id=run.run_id)
-        self._emit({"event": "run_started", "run_id": run.run_id, **run.meta})
-
-    def _finish_run(self) -> None:
-        run = self.run
-        if run is None:
-            return
-        self.rows.finish()
-        ev = {"event": "run_ended", "run_id": run.run_id, "end_reason": run.end_reason or "ended",
-              "n_samples": run.rows, "cycle": self.cycle,
-              "t_s": self.last_sample.t_s if self.last_sample is not None else 0.0,
-              "recording": str(run.recording.path) if run.recording else None,
-              "trips": [t.as_dict() for t in self.supervisor.trips[run.trips0:]]}
-        if run.recording is not None:
-            run.recording.event(ev)
-        self.run = None
-        self._post_trip_left = -1
-        # The core closes the file, then publishes the event: a console that opens the
-        # recording on run_ended finds it complete.
-        self._emit_raw(("run_closed", run, ev))
-
-    def _abandon_run(self, reason: str) -> None:
-        run = self.run
-        if run is not None:
-            run.end_reason = run.end_reason or reason
-            self._finish_run()
 
     def _close_driver(self) -> None:
         try:

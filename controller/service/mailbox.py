@@ -1,4 +1,4 @@
-"""Operator requests to the control loop, and how the loop applies them.
+"""Operator requests to the control loop, how the loop applies them, and the runs they start.
 
 Commands are prepared off-loop (controllers built, motions loaded, files created) and reach
 the loop as :class:`Request` objects in a ``queue.SimpleQueue``, polled non-blocking once
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -169,6 +170,51 @@ class RequestHandling:
         else:
             raise Refused("unknown_command", f"unknown loop request {op!r}")
         return {"state": self.lifecycle.state.value}
+
+    # -- runs: started by a request, ended by the cycle or by a request ---------------------
+    def _begin_run(self, run: Run) -> None:
+        if self.clock.simulated:
+            # The campaign starts from a fresh driver: plant at rest, noise from its seed.
+            self.driver.close()
+            self.driver.open()
+            self.supervisor.reset()
+            self.last_sample = None
+        self.supervisor.begin_moving()
+        self.driver.enable()
+        self.run = run
+        self._runs += 1
+        self.telemetry.new_run(self._runs, tuple(run.controller.SIGNALS))
+        run.trips0 = len(self.supervisor.trips)
+        run.start_cycle = self.cycle
+        self.ramp.ref_scale = 1.0
+        self._post_trip_left = -1
+        self.rows.begin(run.recording, time.monotonic_ns())
+        self._transition(State.RUNNING, "start", run_id=run.run_id)
+        self._emit({"event": "run_started", "run_id": run.run_id, **run.meta})
+
+    def _finish_run(self) -> None:
+        run = self.run
+        if run is None:
+            return
+        self.rows.finish()
+        ev = {"event": "run_ended", "run_id": run.run_id, "end_reason": run.end_reason or "ended",
+              "n_samples": run.rows, "cycle": self.cycle,
+              "t_s": self.last_sample.t_s if self.last_sample is not None else 0.0,
+              "recording": str(run.recording.path) if run.recording else None,
+              "trips": [t.as_dict() for t in self.supervisor.trips[run.trips0:]]}
+        if run.recording is not None:
+            run.recording.event(ev)
+        self.run = None
+        self._post_trip_left = -1
+        # The core closes the file, then publishes the event: a console that opens the
+        # recording on run_ended finds it complete.
+        self._emit_raw(("run_closed", run, ev))
+
+    def _abandon_run(self, reason: str) -> None:
+        run = self.run
+        if run is not None:
+            run.end_reason = run.end_reason or reason
+            self._finish_run()
 
     def _check_cause_gone(self) -> None:
         sup = self.supervisor
