@@ -5,7 +5,8 @@ node 1, CiA 404 LVDT node 2 and accelerometer node 3, CiA 401 hydraulics output 
 default) around :class:`plant_sim.model.TablePlant`.
 
 Per SYNC, in **lockstep** mode (one period per SYNC; deterministic, as fast as the transport
-allows), exactly the order of :class:`drivers.sim.InProcessDriver`:
+allows), exactly the order of :class:`drivers.sim.InProcessDriver` (both run
+:class:`plant_sim.sync.SyncStep`):
 
 1. advance the plant one period with the spool command the valve's state drives (the setpoint
    made active at the previous SYNC, unless a fault reaction or NMT change acted since; not
@@ -65,6 +66,7 @@ from plant_sim import faults as F
 from plant_sim.model import D_T, V_T, X_Q, TablePlant
 from plant_sim.nodes import DigitalOutputNode, SensorNode, Transmitter, ValveNode
 from plant_sim.params import load_plant_params
+from plant_sim.sync import SyncStep
 
 _log = logging.getLogger(__name__)
 
@@ -170,7 +172,7 @@ class HilSimulator(Transmitter):
         self.bus_off = False
         self._stop = threading.Event()
         self._session = False
-        self._first = True
+        self._sync = SyncStep(plant)
         self._sync_count = 0
         self._sync_counter_last = 0
         self._t_session = 0.0
@@ -326,6 +328,9 @@ class HilSimulator(Transmitter):
             self.accel.sample(a)
         self._next_tick += self.period_s * (1 + int(late / self.period_s))
 
+    def _latch_valve_command(self) -> float:
+        return wire.decode_valve(self.valve.valve_command_counts())
+
     # -- frames --------------------------------------------------------------------------
     def _on_nmt(self, msg) -> None:
         if msg.dlc != 2:
@@ -352,7 +357,7 @@ class HilSimulator(Transmitter):
         self.bus_off = False
         self.schedule.restart()
         self._session = True
-        self._first = True
+        self._sync.reset()
         self._sync_count = 0
         self._t_session = now
         self._free_run_until = 0.0
@@ -375,15 +380,10 @@ class HilSimulator(Transmitter):
             return  # the master was lost: time is the simulator's own until a new NMT start
         plant = self.plant
         valve = self.valve
-        if self.mode == "lockstep":
-            if not self._first:
-                # The command of the period that ends now is what the valve's state drives
-                # (the setpoint made active at the last SYNC, unless a fault reaction or NMT
-                # change has acted since).
-                plant.advance(wire.decode_valve(valve.spool_command_counts()))
-            self._first = False
-        valve.on_sync()
-        d, a, p = plant.sample()
+        # The period that ends now ran on what the valve's state drives (the setpoint made
+        # active at the last SYNC, unless a fault reaction or NMT change has acted since).
+        self._sync.active_v = wire.decode_valve(valve.spool_command_counts())
+        d, a, p = self._sync(self._latch_valve_command, advance=self.mode == "lockstep")
         self._sync_count += 1
         if self.schedule.specs:
             for spec in self.schedule.due(self._sync_count, time.monotonic() - self._t_session):
