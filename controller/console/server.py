@@ -69,7 +69,7 @@ class Console:
     def _build_app(self) -> web.Application:
         app = web.Application(middlewares=[self._guard])
         app.router.add_get("/", self._index)
-        app.router.add_get("/favicon.ico", lambda request: web.Response(status=204))
+        app.router.add_get("/favicon.ico", self._no_content)
         app.router.add_static("/static/", STATIC, append_version=False)
         app.router.add_get("/ws", self._ws)
         r = app.router
@@ -161,6 +161,10 @@ class Console:
                 return
 
     # -- API -------------------------------------------------------------------------------------
+    @staticmethod
+    async def _no_content(request: web.Request) -> web.Response:
+        return web.Response(status=204)
+
     async def _index(self, request: web.Request) -> web.FileResponse:
         return web.FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
 

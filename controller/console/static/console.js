@@ -16,7 +16,7 @@ const live = {
 };
 // Telemetry-to-screen latency, read by `shaketable bench console`: the service's publication
 // time (time_s) and the bridge's receipt (rx_s) against the next animation frame after the draw.
-window.consoleStats = {latency_ms: [], bridge_ms: [], frames: 0, samples: 0};
+window.consoleStats = {latency_ms: [], bridge_ms: [], draw_ms: [], frames: 0, samples: 0};
 window.consolePages = window.consolePages || [];   // extension pages (server.EXTENSIONS)
 
 // ---- formatting ------------------------------------------------------------------------
@@ -138,6 +138,7 @@ function frame() {
   if (st.latency_ms.length > 20000) { st.latency_ms.splice(0, 10000); st.bridge_ms.splice(0, 10000); }
   live.drawnAt = [];
   if (live.pending.length) {
+    const t0 = performance.now();
     for (const m of live.pending) ingest(m.data);
     st.samples += live.pending.length;
     live.drawnAt = live.pending;
@@ -146,6 +147,8 @@ function frame() {
     draw();
     panel();
     st.frames += 1;
+    st.draw_ms.push(performance.now() - t0);
+    if (st.draw_ms.length > 20000) st.draw_ms.splice(0, 10000);
   }
   requestAnimationFrame(frame);
 }
