@@ -93,7 +93,8 @@ def _load_through_page(page, record: str, scale: float, mass_kg: float) -> str:
     page.fill("#load-mass", str(mass_kg))
     page.click("#btn-preview")
     page.wait_for_function("!document.getElementById('preview-verdict').textContent.startsWith('computing')"
-                           " && document.getElementById('plot-preview').dataset.record")
+                           f" && document.getElementById('plot-preview').dataset.record === '{record}'"
+                           f" && Number(document.getElementById('plot-preview').dataset.scale) === {scale}")
     return page.inner_text("#preview-verdict")
 
 

@@ -5,6 +5,7 @@
 
 const G = 9.80665;
 const WINDOW_S = 10;               // scrolling window of the live plots [s]
+const PLOT_HEIGHT = 215;           // [px] per live plot
 const API = {"X-Shaketable": "1"};
 const $ = (id) => document.getElementById(id);
 
@@ -43,10 +44,10 @@ const xWindow = (u, min, max) => (max === null || !isFinite(max)) ? [0, WINDOW_S
 
 function plot(el, title, yLabel, series, extra) {
   const opts = Object.assign({
-    title, width: el.clientWidth || 800, height: 160,
+    title, width: el.clientWidth || 800, height: PLOT_HEIGHT,
     scales: {x: {time: false, range: xWindow}, y: {range: ySafe}},
     legend: {live: false},
-    axes: [{label: "time [s]"}, {label: yLabel, size: 70}],
+    axes: [{label: "time [s]", space: 50}, {label: yLabel, size: 62, space: 24}],
     series: [{label: "time [s]"}].concat(series),
   }, extra || {});
   return new uPlot(opts, [[]].concat(series.map(() => [])), el);
@@ -63,10 +64,10 @@ function makeCharts() {
     [{label: "valve command", stroke: "#8e44ad", width: 1}, limitSeries("+command limit"), limitSeries("−command limit")]);
   charts.force = plot($("plot-force"), "Actuator force (piston area × ΔP)", "force [kN]",
     [{label: "actuator force", stroke: "#e07a00", width: 1}, limitSeries("+force limit"), limitSeries("−force limit")]);
-  charts.gains = plot($("plot-gains"), "Adaptive gains (relative to their value at the start of the run)", "gain / start value",
+  charts.gains = plot($("plot-gains"), "Adaptive gains (relative to their start value)", "gain / start value [1]",
     [{label: "K_p displacement", stroke: "#1f77b4"}, {label: "K_p velocity", stroke: "#2ca02c"}, {label: "K_u", stroke: "#d62728"}]);
   window.addEventListener("resize", () => {
-    for (const c of Object.values(charts)) c.setSize({width: c.root.parentElement.clientWidth, height: 170});
+    for (const c of Object.values(charts)) c.setSize({width: c.root.parentElement.clientWidth, height: PLOT_HEIGHT});
   });
 }
 
@@ -302,7 +303,7 @@ async function getJson(url) {
 }
 
 // ---- loading with the feasibility preview ------------------------------------------------------
-let previewChart = null, previewTimer = null;
+let previewChart = null, previewTimer = null, previewSeq = 0;
 async function loadRecords() {
   const sel = $("load-record");
   if (sel.options.length) return;
@@ -321,9 +322,15 @@ function schedulePreview() { clearTimeout(previewTimer); previewTimer = setTimeo
 async function preview() {
   const q = new URLSearchParams({record: $("load-record").value, scale: $("load-scale").value, mass_kg: $("load-mass").value});
   $("preview-verdict").textContent = "computing the preview…"; $("preview-verdict").className = "verdict";
+  // Only the newest request is shown: an older answer arriving late must not replace it.
+  const mine = ++previewSeq;
   let p;
   try { p = await getJson(`/api/preview?${q}`); }
-  catch (err) { $("preview-verdict").textContent = err.message; $("preview-verdict").className = "verdict bad"; return; }
+  catch (err) {
+    if (mine === previewSeq) { $("preview-verdict").textContent = err.message; $("preview-verdict").className = "verdict bad"; }
+    return;
+  }
+  if (mine !== previewSeq) return;
   const v = $("preview-verdict");
   v.textContent = (p.feasible ? "Feasible: " : "NOT feasible: ") + p.message + (p.enforced ? "" : " (the service does not enforce this check)");
   v.className = "verdict " + (p.feasible ? "ok" : "bad");
@@ -345,16 +352,19 @@ async function preview() {
     axes: [{label: "time [s]"}, {label: "acceleration [g]", size: 70}, {label: "displacement [mm]", side: 1, scale: "mm", grid: {show: false}, size: 70}],
     series: [{label: "time [s]"}, {label: "desired acceleration", stroke: "#1f77b4"},
              {label: "table displacement", stroke: "#2a9d8f", scale: "mm"},
-             Object.assign(limitSeries("±stroke rating"), {scale: "mm"})],
+             Object.assign(limitSeries("+stroke rating"), {scale: "mm"}),
+             Object.assign(limitSeries("−stroke rating"), {scale: "mm"})],
   }, mergeTraces(a, d, stroke), el);
   el.dataset.record = p.record;
+  el.dataset.scale = String(p.scale);
 }
 
 function mergeTraces(a, d, strokeMm) {
   // Both traces come from the same sample grid and the same decimation buckets; align on a's time.
   const n = Math.min(a.t_s.length, d.t_s.length);
   const t = a.t_s.slice(0, n);
-  return [t, a.y.slice(0, n).map((v) => v / G), d.y.slice(0, n).map((v) => 1000 * v), new Array(n).fill(strokeMm)];
+  return [t, a.y.slice(0, n).map((v) => v / G), d.y.slice(0, n).map((v) => 1000 * v),
+          new Array(n).fill(strokeMm), new Array(n).fill(strokeMm === null ? null : -strokeMm)];
 }
 
 function wireLoad() {
