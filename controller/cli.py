@@ -66,7 +66,7 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     sub.required = True
     chosen = _first_word(argv)
     _add_table(sub, COMMANDS, chosen)
-    bench = sub.add_parser("bench", help="benchmarks (not tests): sim, loop, can, study",
+    bench = sub.add_parser("bench", help="benchmarks (not tests): sim, loop, can, study, console",
                            description="Benchmarks; each writes a JSON file.")
     bsub = bench.add_subparsers(dest="bench", metavar="WHAT")
     bsub.required = True

@@ -182,3 +182,41 @@ def test_status_carries_valve_mode_limits_and_paths(operator_service):
     for k in ("stroke_m", "velocity_limit_m_s", "accel_limit_m_s2", "force_limit_n", "valve_saturation_v"):
         assert s["limits"][k] == limits[k]
     assert s["paths"]["recording_dir"].endswith("runs0")
+
+
+def _watch(bridge, until, timeout_s: float = 10.0) -> None:
+    import time
+
+    published = []
+    loop = asyncio.new_event_loop()
+    bridge.start(loop, published.append)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not until(bridge) and time.monotonic() < deadline:
+            loop.run_until_complete(asyncio.sleep(0.05))
+    finally:
+        bridge.close()
+        loop.close()
+
+
+def test_bridge_reaches_a_curve_service_only_with_keys(operator_service, tmp_path):
+    from controller.console.bridge import ServiceBridge
+    from controller.service import keys
+
+    server_pub, server_sec = keys.generate(tmp_path / "server", "server")
+    _, console_sec = keys.generate(tmp_path / "allowed", "console")
+    any_port = "tcp://127.0.0.1:*"
+    client, core = operator_service({"loop": {"clock": "lockstep"}, "operator": {
+        "command_endpoint": any_port, "telemetry_endpoint": any_port,
+        "curve_secret_key_path": str(server_sec), "curve_authorized_dir": str(tmp_path / "allowed")}})
+    endpoints = (core.on_telemetry.__self__.command_endpoint, client_telemetry(core))
+
+    with_keys = ServiceBridge(*endpoints, curve_secret_key_path=str(console_sec),
+                              curve_server_key=str(server_pub), timeout_s=2.0)
+    _watch(with_keys, lambda b: b.snapshot is not None)
+    assert with_keys.snapshot["state"] == "IDLE" and with_keys.link["up"] is True
+
+    without = ServiceBridge(*endpoints, timeout_s=0.5)
+    _watch(without, lambda b: "handshake" in b.link["message"] or "unreachable" in b.link["message"])
+    assert without.snapshot is None and without.link["up"] is False
+    assert "handshake" in without.link["message"] or "no reply" in without.link["message"]
