@@ -8,6 +8,8 @@ const WINDOW_S = 10;               // scrolling window of the live plots [s]
 const PLOT_HEIGHT = 215;           // [px] per live plot
 const API = {"X-Shaketable": "1"};
 const $ = (id) => document.getElementById(id);
+// Text from the service or from file names goes into markup only escaped.
+const esc = (v) => String(v ?? "").replace(/[&<>"']/g, (c) => ({"&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;"}[c]));
 
 const live = {
   status: null, telemetry: null, pending: [], drawnAt: [], trips: [],
@@ -214,7 +216,7 @@ function panel() {
 
 function tripItem(tr) {
   const vals = tr.values ? Object.entries(tr.values).map(([k, v]) => `${k} = ${typeof v === "number" ? v.toPrecision(4) : v}`).join(", ") : "";
-  return `<li data-cause="${tr.cause}"><b>${tr.cause}</b> ${tr.tier ? `(${tr.tier})` : ""} ${tr.message || ""}${vals ? ` [${vals}]` : ""}</li>`;
+  return `<li data-cause="${esc(tr.cause)}"><b>${esc(tr.cause)}</b> ${tr.tier ? `(${esc(tr.tier)})` : ""} ${esc(tr.message)}${vals ? ` [${esc(vals)}]` : ""}</li>`;
 }
 
 // ---- websocket -------------------------------------------------------------------------------
@@ -309,7 +311,7 @@ async function loadRecords() {
   if (sel.options.length) return;
   try {
     const recs = await getJson("/api/records");
-    sel.innerHTML = recs.map((r) => `<option value="${r.name}" ${r.available ? "" : "disabled"}>${r.label}${r.available ? "" : " — file missing"}</option>`).join("");
+    sel.innerHTML = recs.map((r) => `<option value="${esc(r.name)}" ${r.available ? "" : "disabled"}>${esc(r.label)}${r.available ? "" : " — file missing"}</option>`).join("");
     const first = recs.find((r) => r.available);
     if (first) sel.value = first.name;
     if (live.status && live.status.specimen_mass_kg !== undefined) $("load-mass").value = live.status.specimen_mass_kg;
@@ -338,8 +340,8 @@ async function preview() {
   const units = {m: ["mm", 1000, 1], "m/s": ["m/s", 1, 3], N: ["kN", 0.001, 1]};
   $("preview-table").tBodies[0].innerHTML = p.checks.map((c) => {
     const [u, k, dg] = units[c.unit] || [c.unit, 1, 3];
-    return `<tr class="${c.ok ? "" : "over"}" data-quantity="${c.quantity}"><td>${c.quantity}</td><td>${fmt(c.demand * k, dg)} ${u}</td>` +
-           `<td>${fmt(c.allowed * k, dg)} ${u}</td><td>${fmt(c.limit * k, dg)} ${u} (${c.parameter})</td><td>${c.ok ? "ok" : "EXCEEDED"}</td></tr>`;
+    return `<tr class="${c.ok ? "" : "over"}" data-quantity="${esc(c.quantity)}"><td>${esc(c.quantity)}</td><td>${fmt(c.demand * k, dg)} ${u}</td>` +
+           `<td>${fmt(c.allowed * k, dg)} ${u}</td><td>${fmt(c.limit * k, dg)} ${u} (${esc(c.parameter)})</td><td>${c.ok ? "ok" : "EXCEEDED"}</td></tr>`;
   }).join("");
   const el = $("plot-preview");
   if (previewChart) previewChart.destroy();
@@ -384,8 +386,8 @@ async function loadRuns() {
   try {
     const runs = await getJson("/api/runs");
     $("runs").tBodies[0].innerHTML = runs.map((r) =>
-      `<tr data-run="${r.name}"><td>${r.started_utc || r.modified_utc}</td><td>${r.record ?? "?"}</td><td>${r.controller ?? "?"}</td>` +
-      `<td>${fmt(r.mass_kg, 0)}</td><td>${r.end_reason ?? (r.error || "in progress")}</td><td>${(r.trips || []).map((t) => t.cause).join(", ")}</td></tr>`).join("");
+      `<tr data-run="${esc(r.name)}"><td>${esc((r.started_utc || r.modified_utc || "").replace("T", " ").slice(0, 19))}</td><td>${esc(r.record ?? "?")}</td><td>${esc(r.controller ?? "?")}</td>` +
+      `<td>${fmt(r.mass_kg, 0)}</td><td>${esc(r.end_reason ?? (r.error || "in progress"))}</td><td>${esc((r.trips || []).map((t) => t.cause).join(", "))}</td></tr>`).join("");
     for (const tr of $("runs").tBodies[0].rows) tr.addEventListener("click", () => openRun(tr.dataset.run));
   } catch (err) { say(`runs: ${err.message}`, false); }
 }
@@ -403,11 +405,11 @@ async function openRun(name) {
     ["peak error", `${fmt(m.peak_error_pct, 2)} %`], ["convergence time", `${fmt(m.convergence_s, 2)} s`],
     ["peak displacement", `${fmt(1000 * m.peak_disp_m, 1)} mm`], ["peak valve command", `${fmt(m.peak_valve_cmd_v, 2)} V`],
     ["samples", `${m.samples} (${fmt(m.duration_s, 1)} s)`], ["ended", `${m.end_reason}${m.complete ? "" : " (file did not end cleanly)"}`]];
-  $("report-metrics").tBodies[0].innerHTML = rows.map(([k, v]) => `<tr><td>${k}</td><td>${v}</td></tr>`).join("");
+  $("report-metrics").tBodies[0].innerHTML = rows.map(([k, v]) => `<tr><td>${k}</td><td>${esc(v)}</td></tr>`).join("");
   $("report-trips").innerHTML = r.trips.length ? r.trips.map(tripItem).join("") : `<li class="none">none</li>`;
-  $("report-figures").innerHTML = r.figures.map((f) => `<img alt="${f}" src="/api/runs/${encodeURIComponent(name)}/figure/${f}">`).join("");
+  $("report-figures").innerHTML = r.figures.map((f) => `<img alt="${esc(f)}" src="/api/runs/${encodeURIComponent(name)}/figure/${encodeURIComponent(f)}">`).join("");
   const sel = $("report-channel");
-  sel.innerHTML = r.channels.map((c) => `<option>${c}</option>`).join("");
+  sel.innerHTML = r.channels.map((c) => `<option>${esc(c)}</option>`).join("");
   sel.value = r.channels.includes("acc_m_s2") ? "acc_m_s2" : r.channels[0];
   sel.onchange = () => plotChannel(name, sel.value);
   plotChannel(name, sel.value);
