@@ -169,7 +169,7 @@ def test_status_carries_valve_mode_limits_and_paths(operator_service):
     client, core = operator_service({"loop": {"clock": "lockstep"}})
     s = client.check("status")
     assert s["valve_mode"] == "disabled"            # IDLE: valve disabled
-    assert s["hydraulics"]["off_output"] is False
+    assert s["hydraulics"] == "on" and s["safety"]["hydraulics_off"] is False
     table = load_plant_params().table
     assert s["ratings"] == {"stroke_m": table.stroke_m, "velocity_limit_m_s": table.velocity_limit_m_s,
                             "force_limit_n": table.force_limit_n}

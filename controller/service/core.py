@@ -491,8 +491,8 @@ class ServiceCore:
         return out
 
     def _console_status(self, health: Mapping[str, Any]) -> dict[str, Any]:
-        """What a live operator display needs beside the snapshot: the valve mode, the
-        hydraulics, every limit with its value (a load may change them, so they are read here,
+        """What a live operator display needs beside the snapshot: the valve mode, every
+        limit with its value (a load may change them, so they are read here,
         not from the config), the table's ratings that the feasibility check uses, and where
         the records, the recordings and the plant parameters are on this host."""
         from pathlib import Path
@@ -501,7 +501,6 @@ class ServiceCore:
         t = self.plant_params.table
         return {
             "valve_mode": health.get("mode"),
-            "hydraulics": {"on": health.get("hydraulics"), "off_output": self.loop.hydraulics_off},
             "limits": {"stroke_m": lim.stroke_m, "stop_within_m": lim.stop_within_m,
                        "velocity_limit_m_s": lim.velocity_limit_m_s,
                        "accel_limit_m_s2": lim.accel_limit_m_s2,

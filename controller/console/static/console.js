@@ -176,8 +176,8 @@ function panel() {
   const s = live.status || {}, d = live.telemetry || {}, lim = s.limits || {};
   if (d.state) setState(d.state);
   $("p-valve-mode").textContent = s.valve_mode || "–";
-  const h = s.hydraulics;
-  $("p-hydraulics").textContent = h ? (h.off_output ? "OFF (interlock output)" : String(h.on)) : "–";
+  const off = s.safety && s.safety.hydraulics_off;
+  $("p-hydraulics").textContent = s.hydraulics ? (off ? `${s.hydraulics} (interlock: hydraulics off)` : s.hydraulics) : "–";
   const ld = s.loaded;
   $("p-loaded").textContent = ld ? `${ld.record}, ×${fmt(ld.scale, 2)}, ${fmt(ld.mass_kg, 0)} kg, ${ld.controller}` : "nothing loaded";
   const run = s.run;
