@@ -100,7 +100,7 @@ def _load_through_page(page, record: str, scale: float, mass_kg: float) -> str:
 
 def test_load_preview_arm_start_stop_abort(page, timer_stack):
     from controller import motion
-    from plant_sim.params import load_plant_params
+    from drivers.rig import load_rig
 
     svc, con = timer_stack
     page.goto(con.url)
@@ -118,7 +118,7 @@ def test_load_preview_arm_start_stop_abort(page, timer_stack):
     scale, mass = 0.5, 2000.0
     verdict = _load_through_page(page, RECORD, scale, mass)
     expected = motion.check_feasibility(motion.prepare(motion.resolve(RECORD), 1000, scale=scale),
-                                        load_plant_params(), mass, raise_if_infeasible=False)
+                                        load_rig(), mass, raise_if_infeasible=False)
     assert verdict.startswith("Feasible")
     assert float(page.inner_text("#preview-max-scale")) == pytest.approx(expected.max_scale, rel=1e-3)
     rows = page.locator("#preview-table tbody tr")
@@ -148,7 +148,8 @@ def test_load_preview_arm_start_stop_abort(page, timer_stack):
     assert re.fullmatch(r"\s*\d+\.\d %", page.inner_text("#p-progress"))
     assert re.fullmatch(r"[+−]\s*\d+\.\d\d mm", page.inner_text("#p-disp").strip())
     assert "stroke" in page.inner_text("#limits")
-    assert page.inner_text("#p-valve-mode") == "active"
+    # The valve mode comes with the once-a-second status snapshot.
+    page.wait_for_function("document.getElementById('p-valve-mode').textContent === 'active'")
 
     page.click("#btn-stop")        # a program stop needs no confirmation
     _state(page, "ARMED", timeout_ms=20_000)

@@ -141,10 +141,10 @@ def test_api_commands_tokens_and_refusals(operator_service):
     assert "scale" in out["bad_args"]["error"]["message"]
     # Preview: the same verdict as the motion library the service's load uses.
     from controller import motion
-    from plant_sim.params import load_plant_params
+    from drivers.rig import load_rig
 
     ref = motion.check_feasibility(motion.prepare(motion.resolve("nacc1"), 1000, scale=10.0),
-                                   load_plant_params(), 0.0, raise_if_infeasible=False)
+                                   load_rig(), 0.0, raise_if_infeasible=False)
     p = out["preview"]
     assert p["feasible"] is False and p["max_scale"] == pytest.approx(ref.max_scale)
     assert [c["ok"] for c in p["checks"]] == [c.ok for c in ref.checks]
@@ -164,13 +164,13 @@ def client_telemetry(core) -> str:
 
 
 def test_status_carries_valve_mode_limits_and_paths(operator_service):
-    from plant_sim.params import load_plant_params
+    from drivers.rig import load_rig
 
     client, core = operator_service({"loop": {"clock": "lockstep"}})
     s = client.check("status")
     assert s["valve_mode"] == "disabled"            # IDLE: valve disabled
     assert s["hydraulics"] == {"output": "on", "off_output": False}
-    table = load_plant_params().table
+    table = load_rig().table
     assert s["ratings"] == {"stroke_m": table.stroke_m, "velocity_limit_m_s": table.velocity_limit_m_s,
                             "force_limit_n": table.force_limit_n}
     assert s["limits"]["command_limit_v"] == pytest.approx(10.0)
