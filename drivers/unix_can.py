@@ -45,6 +45,7 @@ or until its stdin closes.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import errno
 import logging
 import os
@@ -117,6 +118,50 @@ def malformed(packet: bytes) -> str | None:
     return None
 
 
+class _Fd:
+    """Non-blocking ``recv``/``send`` on one socket that keep the GIL.
+
+    Python's socket methods release the GIL around every system call, even one that cannot
+    block; in a process whose other threads run Python (the service: recorder, operator
+    server), each release can cost the real-time thread a switch interval before it gets the
+    GIL back.  These calls go through libc with ``MSG_DONTWAIT`` via ``ctypes.PyDLL``, which
+    keeps the GIL; only :func:`_wait` (``select``) releases it, and only to block.
+    """
+
+    _libc = ctypes.PyDLL(None, use_errno=True)
+    _recv = _libc.recv
+    _recv.argtypes = (ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
+    _recv.restype = ctypes.c_ssize_t
+    _send = _libc.send
+    _send.argtypes = (ctypes.c_int, ctypes.c_char_p, ctypes.c_size_t, ctypes.c_int)
+    _send.restype = ctypes.c_ssize_t
+    _FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
+    _AGAIN = frozenset({errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR})
+
+    def __init__(self, fd: int):
+        self.fd = fd
+        self._buf = ctypes.create_string_buffer(_RECV_BYTES)
+
+    def recv(self) -> bytes | None:
+        """The next packet (``b""``: the peer closed), or None when none is queued."""
+        n = self._recv(self.fd, self._buf, _RECV_BYTES, self._FLAGS)
+        if n >= 0:
+            return ctypes.string_at(self._buf, n)
+        return self._again()
+
+    def send(self, packet: bytes) -> bool:
+        """True when sent; False when the socket buffer is full."""
+        if self._send(self.fd, packet, len(packet), self._FLAGS) >= 0:
+            return True
+        return bool(self._again())
+
+    def _again(self):
+        err = ctypes.get_errno()
+        if err in self._AGAIN:
+            return None
+        raise OSError(err, os.strerror(err))
+
+
 def _wait(fd: int, for_write: bool, timeout_s: float | None) -> bool:
     # select() has microsecond timeouts; poll() and socket timeouts round up to whole
     # milliseconds, a full period at 1 kHz.
@@ -158,24 +203,20 @@ class UnixCanBus(BusABC):
                                              "answer the handshake (not a unixcan bus server?)")
         self._sock = sock
         self._fd = sock.fileno()
+        self._io = _Fd(self._fd)
         self._state = BusState.ACTIVE
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
     # -- BusABC hooks ------------------------------------------------------------------------
     def _recv_internal(self, timeout: float | None):
         try:
-            packet = self._sock.recv(_RECV_BYTES, socket.MSG_DONTWAIT)
-        except BlockingIOError:
-            if timeout is not None and timeout <= 0:
-                return None, False
-            if not _wait(self._fd, False, timeout):
-                return None, False
-            try:
-                packet = self._sock.recv(_RECV_BYTES, socket.MSG_DONTWAIT)
-            except BlockingIOError:  # another thread of this process took it
-                return None, False
-            except OSError as exc:
-                raise self._lost(exc) from None
+            packet = self._io.recv()
+            if packet is None:
+                if (timeout is not None and timeout <= 0) or not _wait(self._fd, False, timeout):
+                    return None, False
+                packet = self._io.recv()
+                if packet is None:  # another thread of this process took it
+                    return None, False
         except OSError as exc:
             raise self._lost(exc) from None
         if not packet:
@@ -188,15 +229,10 @@ class UnixCanBus(BusABC):
     def send(self, msg: Message, timeout: float | None = None) -> None:
         packet = pack(msg, time.time())
         try:
-            try:
-                self._sock.send(packet, socket.MSG_DONTWAIT)
-            except BlockingIOError:
-                if not _wait(self._fd, True, timeout):
+            if not self._io.send(packet):
+                if not _wait(self._fd, True, timeout) or not self._io.send(packet):
                     raise can.CanOperationError(f"unixcan {self.channel!r}: transmit buffer full "
-                                                f"after {timeout} s") from None
-                self._sock.send(packet)
-        except can.CanError:
-            raise
+                                                f"after {timeout} s")
         except OSError as exc:
             raise self._lost(exc) from None
 

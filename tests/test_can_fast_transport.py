@@ -101,12 +101,12 @@ def test_two_processes_exchange_streams_in_order_and_every_member_sees_one_bus_o
     watchers = [can.BufferedReader(), can.BufferedReader()]
     watch_buses = [bus(hub.channel), bus(hub.channel)]
     notifiers = [can.Notifier(b, [w], timeout=0.05) for b, w in zip(watch_buses, watchers)]
+    me = bus(hub.channel)  # on the bus before the peer starts sending
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), *sys.path]))
     peer = subprocess.Popen([sys.executable, "-c", _PEER, hub.channel, str(n)], stdout=subprocess.PIPE,
                             text=True, env=env)
     try:
         assert peer.stdout.readline().strip() == "open"
-        me = bus(hub.channel)
         assert exchange(me, 0x200, 0x300, n) == list(range(n))   # complete and in order
         assert peer.stdout.readline().split() == ["received", "1"]
         assert peer.wait(10) == 0
