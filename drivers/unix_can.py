@@ -34,7 +34,9 @@ Wire format (one frame per packet, little endian): ``timestamp f64`` (sender's
 ``dlc u8``, then the data bytes (0..64).  A member opens with the 8-byte hello
 :data:`HELLO` plus one option byte; the hub answers :data:`HELLO`.
 
-Command line::
+The hub (:mod:`drivers.unix_can_hub`) also runs the members' periodic transmit tasks
+(``send_periodic``), as SocketCAN's broadcast manager does, so a member stalled in Python
+cannot starve its heartbeat.  Command line::
 
     python -m drivers.unix_can serve --channel NAME [--priority N]
 
@@ -44,13 +46,10 @@ or until its stdin closes.
 
 from __future__ import annotations
 
-import argparse
 import ctypes
 import errno
-import logging
 import os
 import select
-import signal
 import socket
 import struct
 import sys
@@ -58,10 +57,18 @@ import time
 
 import can
 from can import BusABC, BusState, Message
+from can.broadcastmanager import (LimitedDurationCyclicSendTaskABC, ModifiableCyclicTaskABC,
+                                  RestartableCyclicTaskABC)
 
 INTERFACE = "unixcan"
 HELLO = b"UNIXCAN\x01"
 _OPT_RECEIVE_OWN = 0x01
+#: A member-to-hub control packet: tag, ``op u8, task_id u32, period_s f64, duration_s f64``,
+#: then (start, modify) the frame.  No frame starts with the tag: its first 8 bytes are the
+#: sender's timestamp, and these bytes read as a float64 are about 1e170 s.
+_CTRL_TAG = b"UNIXCANc"
+_CONTROL = struct.Struct("<BIdd")
+OP_START, OP_STOP, OP_MODIFY = 1, 2, 3
 _HEADER = struct.Struct("<dIBB")
 _MAX_PACKET = _HEADER.size + 64
 _RECV_BYTES = _MAX_PACKET + 1  # one byte more: a longer (truncated) packet shows as too long
@@ -69,8 +76,6 @@ _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
 #: Socket buffer asked for on both sides [bytes]; the kernel caps it (net.core.wmem_max).
 _SOCKET_BUFFER_BYTES = 1 << 20
 _ABSTRACT_PREFIX = "shaketable-unixcan/"
-
-_log = logging.getLogger(__name__)
 
 
 def address(channel: str) -> str | bytes:
@@ -236,6 +241,28 @@ class UnixCanBus(BusABC):
         except OSError as exc:
             raise self._lost(exc) from None
 
+    def _send_periodic_internal(self, msgs, period: float, duration: float | None = None,
+                                autostart: bool = True, modifier_callback=None):
+        """One frame at a fixed period: a task of the hub (as SocketCAN's broadcast manager),
+        immune to stalls of this process.  A sequence of frames or a ``modifier_callback``
+        needs code run per transmission: python-can's thread-based task then."""
+        msgs = _HubCyclicTask._check_and_convert_messages(msgs)
+        if modifier_callback is not None or len(msgs) > 1:
+            return BusABC._send_periodic_internal(self, msgs, period, duration, autostart, modifier_callback)
+        self._task_ids = getattr(self, "_task_ids", 0) + 1
+        return _HubCyclicTask(self, self._task_ids, msgs, period, duration, autostart)
+
+    def _control(self, op: int, task_id: int, period_s: float = 0.0, duration_s: float = 0.0,
+                 msg: Message | None = None) -> None:
+        packet = _CTRL_TAG + _CONTROL.pack(op, task_id, period_s, duration_s)
+        if msg is not None:
+            packet += pack(msg, 0.0)
+        try:
+            if not self._io.send(packet) and not (_wait(self._fd, True, 1.0) and self._io.send(packet)):
+                raise can.CanOperationError(f"unixcan {self.channel!r}: transmit buffer full")
+        except OSError as exc:
+            raise self._lost(exc) from None
+
     def fileno(self) -> int:
         return self._fd
 
@@ -256,210 +283,41 @@ class UnixCanBus(BusABC):
         return can.CanOperationError(f"unixcan {self.channel!r}: the bus server is gone ({why})")
 
 
-class _Member:
-    __slots__ = ("sock", "fd", "greeted", "own", "dropped", "rx")
+class _HubCyclicTask(LimitedDurationCyclicSendTaskABC, ModifiableCyclicTaskABC, RestartableCyclicTaskABC):
+    """A periodic frame transmitted by the hub for its bus (see ``_send_periodic_internal``)."""
 
-    def __init__(self, sock: socket.socket):
-        self.sock = sock
-        self.fd = sock.fileno()
-        self.greeted = False
-        self.own = False
-        self.dropped = 0
-        self.rx = 0
+    def __init__(self, bus: UnixCanBus, task_id: int, msgs, period: float, duration: float | None,
+                 autostart: bool):
+        super().__init__(msgs, period, duration)
+        self._bus = bus
+        self.task_id = task_id
+        if autostart:
+            self.start()
 
+    def start(self) -> None:
+        self._bus._control(OP_START, self.task_id, self.period, self.duration or 0.0, self.messages[0])
 
-class BusServer:
-    """The hub of one ``unixcan`` channel (see the module docstring).
-
-    :meth:`serve` runs the forwarding loop in the calling thread until :meth:`close`; the
-    command line runs it as a process of its own, which is how the bus is meant to be used.
-    """
-
-    #: Packets taken from one member before the others get a turn (fairness, bounded latency).
-    BURST = 64
-
-    def __init__(self, channel: str):
-        self.channel = str(channel)
-        addr = address(self.channel)
-        self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        try:
-            if isinstance(addr, str) and os.path.exists(addr):
-                self._claim_stale_path(addr)
-            self._listener.bind(addr)
-            self._listener.listen(64)
-        except OSError as exc:
-            self._listener.close()
-            raise can.CanInitializationError(f"unixcan channel {self.channel!r}: cannot listen "
-                                             f"({exc.strerror or exc})") from None
-        self._path = addr if isinstance(addr, str) else None
-        self._members: dict[int, _Member] = {}
-        self._stop_r, self._stop_w = os.pipe()
-        self.frames = 0
-        self.dropped = 0
-        self.malformed = 0
-
-    @staticmethod
-    def _claim_stale_path(path: str) -> None:
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        try:
-            probe.connect(path)
-        except ConnectionRefusedError:
-            os.unlink(path)  # left by a server that died; nobody listens there
-            return
-        finally:
-            probe.close()
-        raise OSError(errno.EADDRINUSE, "another bus server serves this channel")
-
-    def serve(self) -> None:
-        ep = select.epoll()
-        lfd = self._listener.fileno()
-        ep.register(lfd, select.EPOLLIN)
-        ep.register(self._stop_r, select.EPOLLIN)
-        members = self._members
-        try:
-            while True:
-                for fd, _ in ep.poll():
-                    if fd == lfd:
-                        self._accept(ep)
-                    elif fd == self._stop_r:
-                        return
-                    elif fd in members:
-                        self._forward(ep, members[fd])
-        finally:
-            ep.close()
-            for m in list(members.values()):
-                m.sock.close()
-            members.clear()
-
-    def _accept(self, ep) -> None:
-        try:
-            sock, _ = self._listener.accept()
-        except OSError:
-            return
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SOCKET_BUFFER_BYTES)
-        m = _Member(sock)
-        self._members[m.fd] = m
-        ep.register(m.fd, select.EPOLLIN)
-
-    def _forward(self, ep, src: _Member) -> None:
-        recv = src.sock.recv
-        for _ in range(self.BURST):
+    def stop(self) -> None:
+        if self._bus._state is BusState.ACTIVE:  # a closed or lost bus has no tasks left
             try:
-                packet = recv(_RECV_BYTES, socket.MSG_DONTWAIT)
-            except BlockingIOError:
-                return
-            except OSError:
-                packet = b""
-            if not packet:  # end of file: the member closed, exited or was killed
-                self._drop_member(ep, src)
-                return
-            if not src.greeted:
-                self._greet(ep, src, packet)
-                continue
-            if malformed(packet):  # never forwarded: every member can trust the frame layout
-                self.malformed += 1
-                continue
-            self.frames += 1
-            src.rx += 1
-            for dst in tuple(self._members.values()):
-                if (dst is src and not dst.own) or not dst.greeted:
-                    continue
-                try:
-                    dst.sock.send(packet, socket.MSG_DONTWAIT)
-                except BlockingIOError:  # that member does not read: its overrun, not the bus's
-                    dst.dropped += 1
-                    self.dropped += 1
-                    if dst.dropped in (1, 1000) or dst.dropped % 100_000 == 0:
-                        _log.warning("unixcan %s: member fd %d is not reading; %d frames dropped "
-                                     "for it", self.channel, dst.fd, dst.dropped)
-                except OSError:
-                    self._drop_member(ep, dst)
-
-    def _greet(self, ep, m: _Member, packet: bytes) -> None:
-        if len(packet) != len(HELLO) + 1 or not packet.startswith(HELLO):
-            _log.warning("unixcan %s: a client without the unixcan handshake; closed", self.channel)
-            self._drop_member(ep, m)
-            return
-        m.own = bool(packet[-1] & _OPT_RECEIVE_OWN)
-        try:
-            m.sock.send(HELLO)
-        except OSError:
-            self._drop_member(ep, m)
-            return
-        m.greeted = True
-
-    def _drop_member(self, ep, m: _Member) -> None:
-        if self._members.pop(m.fd, None) is None:
-            return
-        try:
-            ep.unregister(m.fd)
-        except (OSError, ValueError):
-            pass
-        m.sock.close()
-
-    def close(self) -> None:
-        """Stop :meth:`serve` (from any thread) and release the channel."""
-        try:
-            os.write(self._stop_w, b"x")
-        except OSError:
-            pass
-
-    def release(self) -> None:
-        """Close the listening socket (after :meth:`serve` returned)."""
-        self._listener.close()
-        if self._path and os.path.exists(self._path):
-            os.unlink(self._path)
-        for fd in (self._stop_r, self._stop_w):
-            try:
-                os.close(fd)
-            except OSError:
+                self._bus._control(OP_STOP, self.task_id)
+            except can.CanOperationError:
                 pass
 
-    def stats(self) -> dict:
-        return {"channel": self.channel, "members": len(self._members), "frames": self.frames,
-                "dropped": self.dropped, "malformed": self.malformed}
-
-
-def _serve(args: argparse.Namespace) -> int:
-    try:
-        server = BusServer(args.channel)
-    except can.CanInitializationError as exc:
-        print(f"unixcan: {exc}", file=sys.stderr)
-        return 1
-    if args.priority:
-        try:  # the hub is on every frame's path: in real time it must not wait behind others
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.priority))
-        except (OSError, AttributeError) as exc:
-            print(f"unixcan: SCHED_FIFO {args.priority} not applied: {exc}", file=sys.stderr)
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: server.close())
-
-    from drivers.can_transport import stdin_lease
-
-    stdin_lease(server.close)
-    print(args.channel, flush=True)
-    try:
-        server.serve()
-    finally:
-        # Exiting anyway: a second SIGTERM (the lease ended first) must not turn a clean exit
-        # into death by signal once the interpreter has dropped the Python handlers.
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, signal.SIG_IGN)
-        server.release()
-        print(f"unixcan: {server.stats()}", file=sys.stderr)
-    return 0
+    def modify_data(self, messages) -> None:
+        super().modify_data(messages)
+        self._bus._control(OP_MODIFY, self.task_id, msg=self.messages[0])
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m drivers.unix_can")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    s = sub.add_parser("serve", help="host a unixcan bus (the hub every member connects to)")
-    s.add_argument("--channel", required=True, help="bus name (abstract socket) or /path/to/socket")
-    s.add_argument("--priority", type=int, default=0, choices=range(0, 100), metavar="0..99",
-                   help="SCHED_FIFO priority of the hub (0: normal scheduler)")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="unixcan %(levelname)s %(message)s")
-    return _serve(args)
+    """``python -m drivers.unix_can serve ...``: run the hub (:mod:`drivers.unix_can_hub`)."""
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] != ["serve"]:
+        print("usage: python -m drivers.unix_can serve --channel NAME [--priority N]", file=sys.stderr)
+        return 2
+    from drivers.unix_can_hub import main as hub_main
+
+    return hub_main(argv[1:])
 
 
 if __name__ == "__main__":

@@ -202,6 +202,68 @@ def test_shutdown_stops_periodic_tasks_and_closes_the_member(hub):
         b.shutdown()
 
 
+def test_periodic_frames_come_from_the_hub_and_follow_modify_stop_and_duration(hub):
+    a, b = bus(hub.channel), bus(hub.channel)
+    try:
+        hb = can.Message(arbitration_id=0x77F, data=b"\x05", is_extended_id=False)
+        task = a.send_periodic(hb, 0.005)
+        assert type(task).__name__ == "_HubCyclicTask"
+        got = [b.recv(2.0) for _ in range(5)]
+        assert all(m.arbitration_id == 0x77F and m.data == b"\x05" for m in got)
+        assert all(t1.timestamp > t0.timestamp for t0, t1 in zip(got, got[1:]))  # stamped per send
+        task.modify_data(can.Message(arbitration_id=0x77F, data=b"\x7f", is_extended_id=False))
+        deadline = time.monotonic() + 2.0
+        while b.recv(2.0).data != b"\x7f":
+            assert time.monotonic() < deadline
+        task.stop()
+        while b.recv(0.05) is not None:
+            pass
+        assert b.recv(0.2) is None
+        a.send_periodic(frames()[0], 0.005, duration=0.05)  # ends by itself
+        assert b.recv(2.0).arbitration_id == 0x181
+        while b.recv(0.2) is not None:
+            pass
+        seq = a.send_periodic([frames()[0], frames()[0]], 0.01)   # a sequence: thread-based
+        assert type(seq).__name__ == "ThreadBasedCyclicSendTask"
+        seq.stop()
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+_OWNER = """
+import sys, can
+bus = can.Bus(interface="unixcan", channel=sys.argv[1])
+bus.send_periodic(can.Message(arbitration_id=0x705, data=b"\\x05", is_extended_id=False), 0.01)
+print("open", flush=True)
+sys.stdin.read()
+"""
+
+
+def test_a_stalled_owner_keeps_its_heartbeat_and_a_killed_one_takes_it_along(hub):
+    b = bus(hub.channel)
+    owner = subprocess.Popen([sys.executable, "-c", _OWNER, hub.channel], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert owner.stdout.readline().strip() == "open"
+        assert b.recv(2.0).arbitration_id == 0x705
+        os.kill(owner.pid, signal.SIGSTOP)             # frozen: not a single Python instruction
+        while b.recv(0) is not None:
+            pass
+        assert [b.recv(2.0).arbitration_id for _ in range(10)] == [0x705] * 10
+        os.kill(owner.pid, signal.SIGKILL)
+        owner.wait(10)
+        while b.recv(0.1) is not None:                 # what was on its way
+            pass
+        assert b.recv(0.3) is None                     # the hub dropped its task with it
+    finally:
+        owner.kill()
+        owner.wait()
+        owner.stdin.close()
+        owner.stdout.close()
+        b.shutdown()
+
+
 _VICTIM = """
 import sys, can
 bus = can.Bus(interface="unixcan", channel=sys.argv[1])
