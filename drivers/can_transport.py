@@ -71,7 +71,7 @@ def open_bus(interface: str, channel, bitrate: int | None = None, **options):
 
     if interface in FORBIDDEN_INTERFACES:
         raise DriverOpenError(f"CAN interface {interface!r} is not allowed here (it sends "
-                              "beyond loopback); use 'remote' on 127.0.0.1 or 'socketcan'")
+                              "beyond loopback); use 'unixcan', 'remote' on 127.0.0.1 or 'socketcan'")
     if interface not in can.VALID_INTERFACES:
         raise DriverOpenError(f"unknown python-can interface {interface!r}; known: "
                               f"{', '.join(sorted(can.VALID_INTERFACES))}")
