@@ -11,7 +11,11 @@ Case conventions (the same for every controller, so comparisons are fair):
   heaviest specimen; then it runs at the largest feasible scale times ``SCALE_MARGIN`` for every
   mass and controller (a lab scales a record once for a test series);
 * the sensor-noise seed depends on (record, mass) only, so the four controllers of one case
-  see the same noise.
+  see the same noise (``Case.seed``: CRC-32 of ``"record/mass"``); the runs of the
+  identification, compensation and iteration methods each draw a fresh seed
+  (:func:`controller.accuracy.seeds.run_seed`), so that no method can learn the noise;
+* after the motion the table is returned to centre (:mod:`controller.recentre`); its final
+  displacement and settling time are summary columns.
 """
 
 from __future__ import annotations
@@ -93,10 +97,11 @@ def run_one(case: Case, motion=None) -> dict:
     res = run_case(ctrl, drv, record_signals=case.keep_traces)
     row = {"record": case.record, "mass_kg": case.mass_kg, "controller": case.controller,
            "scale": case.scale, "seed": case.seed, "cold_start": case.cold_start,
-           **summarize(res.desired_m_s2, res.acc_m_s2, 1.0 / case.rate_hz),
+           **summarize(res.desired_m_s2, res.acc_m_s2, 1.0 / case.rate_hz, res.truth_acc_m_s2),
            "peak_disp_m": float(np.max(np.abs(res.disp_m))),
            "peak_valve_cmd_v": float(np.max(np.abs(res.valve_cmd_v))),
-           "duration_s": float(res.t_s[-1]), "wall_s": time.perf_counter() - t0}
+           "duration_s": float(res.t_s[-1]), **recentre_columns(res),
+           "wall_s": time.perf_counter() - t0}
     if ctrl.kind in ("mrac", "mrac+tvc") and case.keep_traces:
         row["final_gains"] = dict(zip(("kp_disp_1_s2", "kp_vel_1_s", "ku"), ctrl.adaptive_gains))
     if case.keep_traces:
@@ -104,6 +109,14 @@ def run_one(case: Case, motion=None) -> dict:
                          "disp_m": res.disp_m, "valve_cmd_v": res.valve_cmd_v,
                          **{n: res.signal(n) for n in ("kp_disp_1_s2", "kp_vel_1_s", "ku", "r_d_m")}}
     return row
+
+
+def recentre_columns(res) -> dict:
+    """The summary columns of the return to centre after the motion (controller.recentre)."""
+    rc = res.meta.get("recentre")
+    if rc is None:
+        return {}
+    return {"recentre_final_disp_m": rc["final_disp_m"], "recentre_settled_s": rc["settled_s"]}
 
 
 def record_scales(records: Iterable[str], rate_hz: float, records_dir: str | None,

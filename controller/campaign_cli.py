@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from controller import paper_results as paper
+from controller.metrics import json_safe
 from controller.campaign import MASSES_KG, Case, build_cases, record_scales, run_cases, run_one
 
 DT_CONTROL_S = 1e-3
@@ -80,7 +81,7 @@ def _simulate(args: argparse.Namespace) -> int:
     traces = row.pop("traces")
     summary = {k: v for k, v in row.items()}
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(json.dumps(json_safe(summary), indent=2, allow_nan=False))
     else:
         print(f"{motion.name} x {args.mass:.0f} kg x {args.controller} (scale {args.scale:g}, "
               f"{row['duration_s']:.1f} s simulated in {row['wall_s']:.1f} s)")
@@ -91,7 +92,7 @@ def _simulate(args: argparse.Namespace) -> int:
         print(f"  peak displacement  {1000 * row['peak_disp_m']:7.1f} mm")
     if args.out:
         from controller import figures
-        (args.out / "metrics.json").write_text(json.dumps(summary, indent=2))
+        (args.out / "metrics.json").write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False))
         title = f"{motion.name}, {args.mass:.0f} kg, {args.controller}"
         gains = ({k: traces[k] for k in ("kp_disp_1_s2", "kp_vel_1_s", "ku")}
                  if args.controller in ("mrac", "mrac+tvc") else None)
@@ -286,18 +287,6 @@ def _acceptance_md(acc: dict) -> str:
     return "\n".join(lines)
 
 
-def _json_safe(obj):
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        return None if not np.isfinite(obj) else float(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
-
-
 def write_outputs(rows: list[dict], scales: dict, out: Path, wall_s: float, figures: bool = True,
                   rate_hz: float = 1000.0) -> dict:
     out.mkdir(parents=True, exist_ok=True)
@@ -308,7 +297,7 @@ def write_outputs(rows: list[dict], scales: dict, out: Path, wall_s: float, figu
     rows = [r for r in rows if not r.get("cold_start")]
     summary = {"runs": rows, "cold_start_runs": cold_rows, "scales": scales, "acceptance": acc,
                "campaign_wall_s": wall_s, "rate_hz": rate_hz}
-    (out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=1))
+    (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=1, allow_nan=False))
     md = ["# Campaign results", "", f"{len(rows)} runs in {wall_s:.1f} s.  Record scales: "
           + ", ".join(f"{k} {v:g}" for k, v in scales.items()), "", _acceptance_md(acc), "", _table2(rows), "",
           _table3(rows), ""]

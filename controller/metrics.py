@@ -5,6 +5,10 @@ Pure numpy/scipy functions of two equally long, equally sampled acceleration his
 m/s^2.  Each docstring gives the exact definition, and how it relates to Tsai et al. (2018):
 
 * :func:`nrms_time_pct` -- Tables 2-3, "time domain RMS" column (a percentage, see ERRATA.md);
+* :func:`nrms_strong_pct` -- the same over the strong-motion window only (5-95 % Arias
+  intensity of the desired motion), so quiet lead-in and coda samples do not dilute the error;
+* :func:`nrms_truth_pct` (in :func:`summarize`, when the true acceleration is given) -- the
+  same against the noise-free table acceleration a simulator knows, free of sensor noise;
 * :func:`freq_error` -- Tables 2-3, "frequency domain RMS (g^2/Hz)" column, whose definition
   the paper does not give; :func:`freq_error_pct` is the same normalised like the time column;
 * :func:`peak_error_pct` -- error of the peak acceleration;
@@ -57,6 +61,34 @@ def nrms_time_pct(desired: np.ndarray, measured: np.ndarray) -> float:
     """
     d, m = _pair(desired, measured)
     return float(np.sqrt(np.mean((d - m) ** 2)) / np.max(np.abs(d)) * 100.0)
+
+
+def strong_motion_window(desired: np.ndarray, lo: float = 0.05, hi: float = 0.95) -> tuple[int, int]:
+    """Sample range [i0, i1) between ``lo`` and ``hi`` of the cumulative Arias intensity.
+
+    The Arias intensity is proportional to the running sum of desired^2 (the constant pi/2g and
+    the sample interval cancel in the fractions), so the window is the one of the 5-95 %
+    significant duration D_5-95 of earthquake engineering (Trifunac & Brady 1975).
+    """
+    d = np.asarray(desired, dtype=float)
+    c = np.cumsum(d * d)
+    if not c[-1] > 0.0:
+        raise ValueError("desired acceleration is zero everywhere; it has no strong-motion window")
+    c = c / c[-1]
+    i0 = int(np.searchsorted(c, lo, side="left"))
+    i1 = int(np.searchsorted(c, hi, side="left")) + 1
+    return i0, max(i1, i0 + 2)
+
+
+def nrms_strong_pct(desired: np.ndarray, measured: np.ndarray) -> float:
+    """:func:`nrms_time_pct` over the 5-95 % Arias window of the desired motion only [%].
+
+    The normaliser stays max|desired| of the whole record (the peak lies inside the window),
+    so the two figures differ only by which samples the RMS averages.
+    """
+    d, m = _pair(desired, measured)
+    i0, i1 = strong_motion_window(d)
+    return float(np.sqrt(np.mean((d[i0:i1] - m[i0:i1]) ** 2)) / np.max(np.abs(d)) * 100.0)
 
 
 def peak_error_pct(desired: np.ndarray, measured: np.ndarray) -> float:
@@ -205,10 +237,35 @@ def convergence_s(desired: np.ndarray, measured: np.ndarray, dt_s: float, window
     return float(t[idx[above[-1] + 1]])
 
 
-def summarize(desired: np.ndarray, measured: np.ndarray, dt_s: float) -> dict[str, float]:
-    """The four headline metrics with their defaults: nrms_time_pct, freq_error, peak_error_pct,
-    convergence_s (see each function)."""
+def summarize(desired: np.ndarray, measured: np.ndarray, dt_s: float,
+              truth: np.ndarray | None = None) -> dict[str, float]:
+    """The headline metrics with their defaults: nrms_time_pct, nrms_strong_pct, freq_error,
+    peak_error_pct, convergence_s, and nrms_truth_pct (see each function).
+
+    ``truth`` is the noise-free table acceleration, which only a simulator knows;
+    nrms_truth_pct is :func:`nrms_time_pct` of desired against it, and NaN without it.
+    NaN marks a figure that does not exist; JSON writers turn it into null (:func:`json_safe`).
+    """
     return {"nrms_time_pct": nrms_time_pct(desired, measured),
+            "nrms_strong_pct": nrms_strong_pct(desired, measured),
+            "nrms_truth_pct": math.nan if truth is None else nrms_time_pct(desired, truth),
             "freq_error": freq_error(desired, measured, dt_s),
             "peak_error_pct": peak_error_pct(desired, measured),
             "convergence_s": convergence_s(desired, measured, dt_s)}
+
+
+def json_safe(obj):
+    """``obj`` with NaN and infinities as None and numpy scalars as Python ones, for JSON."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj

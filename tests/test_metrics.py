@@ -183,10 +183,37 @@ def test_a_time_invariant_error_has_converged_from_the_start(request, name):
     assert metrics.convergence_s(d, m, p.dt_s) - _first_active_s(d, m, p.dt_s) <= 1.5
 
 
-def test_summarize_has_the_four_headline_metrics():
+def test_summarize_has_the_headline_metrics():
     d, m = _converging_pair()
     out = metrics.summarize(d, m, DT)
-    assert set(out) == {"nrms_time_pct", "freq_error", "peak_error_pct", "convergence_s"}
+    assert set(out) == {"nrms_time_pct", "nrms_strong_pct", "nrms_truth_pct", "freq_error",
+                        "peak_error_pct", "convergence_s"}
     assert out["nrms_time_pct"] == metrics.nrms_time_pct(d, m)
     assert out["convergence_s"] == metrics.convergence_s(d, m, DT)
+    assert math.isnan(out["nrms_truth_pct"])            # no truth given
     assert all(isinstance(v, float) for v in out.values())
+    truth = 0.5 * (d + m)
+    assert metrics.summarize(d, m, DT, truth)["nrms_truth_pct"] == metrics.nrms_time_pct(d, truth)
+
+
+def test_strong_motion_window_is_the_5_95_percent_arias_window():
+    # Unit burst in the middle of a quiet record: energy fractions are exact sample counts.
+    d = np.zeros(1000)
+    d[300:700] = 1.0                       # cumulative energy reaches 5 % at 320, 95 % at 680
+    i0, i1 = metrics.strong_motion_window(d)
+    assert (i0, i1) == (319, 680)
+    m = d.copy()
+    m[:300] = 0.3                          # error outside the window only
+    assert metrics.nrms_strong_pct(d, m) == 0.0
+    assert metrics.nrms_time_pct(d, m) > 0.0
+    m2 = d.copy()
+    m2[400:500] = 0.0                      # error of 1 on 100 of the 361 window samples
+    assert metrics.nrms_strong_pct(d, m2) == pytest.approx(100.0 * math.sqrt(100 / 361))
+
+
+def test_json_safe_turns_nan_and_inf_into_null():
+    import json
+    out = json.dumps(metrics.json_safe({"a": math.nan, "b": [np.float64(math.inf), np.int64(3)],
+                                        "c": np.array([1.0, math.nan]), "d": np.bool_(True)}),
+                     allow_nan=False)
+    assert json.loads(out) == {"a": None, "b": [None, 3], "c": [1.0, None], "d": True}
