@@ -55,6 +55,19 @@ class Case:
     #: Start the adaptive gains from neutral values (K_p = 0, K_u = 1) instead of the tuned
     #: ones: the "inappropriate initial parameters" of the paper's Figure 10 discussion.
     cold_start: bool = False
+    #: ``paper`` (the controller alone), ``comp`` (single-pass compensation identified per
+    #: case) or ``iter`` (drive iteration); see controller.accuracy.methods.
+    method: str = "paper"
+    #: Plant variant (plant_sim/params_variants.py): ``committed`` or an ablation/perturbation.
+    plant: str = "committed"
+    #: ``paper`` inner loop, or ``retuned`` (K_af = K_ar raised, controller/accuracy/retune.py).
+    inner: str = "paper"
+    #: Online adaptive feedforward on top of the compensation (method ``comp``).
+    adaptive: bool = False
+    #: Specimen stiffness -40 % halfway through the record.
+    damage: bool = False
+    #: Amplitude of the iterations (method ``iter``); the test then runs at full level.
+    iteration_scale: float = 1.0
 
     @property
     def seed(self) -> int:
@@ -81,6 +94,9 @@ def run_one(case: Case, motion=None) -> dict:
     from controller.runner import run_case
     from drivers.sim import InProcessDriver
 
+    if case.method != "paper":
+        from controller.accuracy.methods import run_method
+        return run_method(case, motion)
     t0 = time.perf_counter()
     if motion is None:
         motion = _prepared(case.record, case.scale, case.rate_hz, case.records_dir)
@@ -91,12 +107,19 @@ def run_one(case: Case, motion=None) -> dict:
         base = load_controller_params()
         params = dataclasses.replace(base, mrac_gains=dataclasses.replace(
             base.mrac_gains, kp0_disp=0.0, kp0_vel=0.0, ku0=1.0))
+    if case.inner == "retuned":
+        from controller.accuracy.retune import retuned_controller_params
+        params = retuned_controller_params(params)
     ctrl = build_controller(case.controller, 1.0 / case.rate_hz, params=params)
     ctrl.load(motion.acc_m_s2)
-    drv = InProcessDriver(case.rate_hz, case.mass_kg, seed=case.seed)
+    if case.plant == "committed":
+        drv = InProcessDriver(case.rate_hz, case.mass_kg, seed=case.seed)
+    else:
+        from controller.accuracy.methods import make_driver
+        drv = make_driver(case, case.seed)
     res = run_case(ctrl, drv, record_signals=case.keep_traces)
     row = {"record": case.record, "mass_kg": case.mass_kg, "controller": case.controller,
-           "scale": case.scale, "seed": case.seed, "cold_start": case.cold_start,
+           "method": "paper", "plant": case.plant, "inner": case.inner, "scale": case.scale, "seed": case.seed, "cold_start": case.cold_start,
            **summarize(res.desired_m_s2, res.acc_m_s2, 1.0 / case.rate_hz, res.truth_acc_m_s2),
            "peak_disp_m": float(np.max(np.abs(res.disp_m))),
            "peak_valve_cmd_v": float(np.max(np.abs(res.valve_cmd_v))),
@@ -154,6 +177,37 @@ def build_cases(records: Iterable[str], masses: Iterable[float], controllers: It
         for kind in ("mrac", "mrac+tvc"):
             if kind in controllers:
                 cases.append(Case(rec, m, kind, scales[rec], rate_hz, records_dir, True, cold_start=True))
+    return cases
+
+
+#: The accuracy methods of ``--methods`` besides ``paper``, run with this controller.
+METHOD_CONTROLLER = "mrac+tvc"
+#: Robustness checks: damage at this mass, perturbed plants at this one.
+DAMAGE_MASS_KG = 7500.0
+PERTURBED_MASS_KG = 10000.0
+
+
+def build_method_cases(records: Iterable[str], masses: Iterable[float], methods: Iterable[str],
+                       scales: dict[str, float], rate_hz: float, records_dir: str | None,
+                       robustness: bool = False) -> list[Case]:
+    """The ``comp`` and ``iter`` cases of every record and mass (mrac+tvc), and with
+    ``robustness`` the damage cases (comp fixed and adaptive, with and without damage, at
+    7.5 t) and the perturbed-plant cases (uncompensated and iter at 10 t)."""
+    from plant_sim.params_variants import PERTURBED
+
+    methods = [m for m in methods if m != "paper"]
+    cases = [Case(rec, float(m), METHOD_CONTROLLER, scales[rec], rate_hz, records_dir, method=meth)
+             for meth in methods for rec in records for m in masses]
+    if robustness:
+        for rec in records:
+            kw = dict(scale=scales[rec], rate_hz=rate_hz, records_dir=records_dir)
+            cases += [Case(rec, DAMAGE_MASS_KG, METHOD_CONTROLLER, method="comp", adaptive=a, damage=d, **kw)
+                      for a, d in ((False, True), (True, False), (True, True))]
+            if DAMAGE_MASS_KG not in masses or "comp" not in methods:
+                cases.append(Case(rec, DAMAGE_MASS_KG, METHOD_CONTROLLER, method="comp", **kw))
+            for v in PERTURBED:
+                cases += [Case(rec, PERTURBED_MASS_KG, METHOD_CONTROLLER, method=meth, plant=v, **kw)
+                          for meth in ("paper", "iter")]
     return cases
 
 

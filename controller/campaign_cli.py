@@ -12,7 +12,8 @@ import numpy as np
 
 from controller import paper_results as paper
 from controller.metrics import json_safe
-from controller.campaign import MASSES_KG, Case, build_cases, record_scales, run_cases, run_one
+from controller.campaign import (MASSES_KG, Case, build_cases, build_method_cases, record_scales,
+                                 run_cases, run_one)
 
 DT_CONTROL_S = 1e-3
 
@@ -114,6 +115,13 @@ def _add_campaign(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controllers", default=None, help="comma-separated subset of controllers (default: all four)")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate [Hz] (default 1000)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--methods", default="paper",
+                   help="comma-separated methods: paper (the controllers alone), comp (single-pass "
+                        "compensation identified per specimen), iter (drive iteration); comp and iter run "
+                        "mrac+tvc (default: paper)")
+    p.add_argument("--robustness", action="store_true",
+                   help="with comp/iter: add specimen damage at 7.5 t (fixed and adaptive feedforward) and "
+                        "the perturbed plants at 10 t (8 Hz specimen, bulk modulus -30 %%, 60 Hz valve with 3 ms)")
 
 
 def _ensure_out_dir(out: Path) -> None:
@@ -158,11 +166,16 @@ def _campaign(args: argparse.Namespace) -> int:
     for rec, s in scales.items():
         if s < 1.0:
             print(f"  {rec}: infeasible at full scale for {max(masses):.0f} kg; runs at scale {s:g}", flush=True)
-    cases = build_cases(records, masses, kinds, scales, args.rate_hz, args.records_dir)
+    methods = _parse_list(args.methods, ("paper",), "--methods", allowed=("paper", "comp", "iter"))
+    cases = build_cases(records, masses, kinds, scales, args.rate_hz, args.records_dir) if "paper" in methods else []
+    cases += build_method_cases(records, masses, methods, scales, args.rate_hz, args.records_dir,
+                                robustness=args.robustness)
 
     def progress(n, total, row):
+        tag = (row.get("method", "paper") + ("+adaptive" if row.get("adaptive") else "") + ("+damage" if row.get("damage") else "")
+               + ("" if row.get("plant", "committed") == "committed" else f"@{row['plant']}"))
         print(f"  [{n:3d}/{total}] {row['record']:<10s} {row['mass_kg']:6.0f} kg {row['controller']:<9s} "
-              f"NRMS {row['nrms_time_pct']:6.2f} %  ({row['wall_s']:.1f} s)", flush=True)
+              f"{tag:<22s} NRMS {row['nrms_time_pct']:6.2f} %  ({row['wall_s']:.1f} s)", flush=True)
 
     rows = run_cases(cases, args.jobs, progress)
     wall = time.perf_counter() - t0
@@ -290,22 +303,44 @@ def _acceptance_md(acc: dict) -> str:
 def write_outputs(rows: list[dict], scales: dict, out: Path, wall_s: float, figures: bool = True,
                   rate_hz: float = 1000.0) -> dict:
     out.mkdir(parents=True, exist_ok=True)
+    from controller.accuracy.acceptance import accuracy_acceptance, accuracy_md, is_main
     traces = {(r["record"], r["mass_kg"], r["controller"], r.get("cold_start", False)): r.pop("traces")
               for r in rows if "traces" in r}
-    acc = acceptance(rows)
+    # The paper's tables and acceptance figures are over the paper runs of the committed plant.
+    paper_rows = [r for r in rows if r.get("method", "paper") == "paper" and r.get("plant", "committed") == "committed"]
+    acc = acceptance(paper_rows) if paper_rows else {}
+    acc_methods = accuracy_acceptance(rows)
+    if any(k.startswith(("comp_", "iter_")) for k in acc_methods):
+        acc["accuracy"] = acc_methods
     cold_rows = [r for r in rows if r.get("cold_start")]
     rows = [r for r in rows if not r.get("cold_start")]
+    paper_rows = [r for r in paper_rows if not r.get("cold_start")]
     summary = {"runs": rows, "cold_start_runs": cold_rows, "scales": scales, "acceptance": acc,
                "campaign_wall_s": wall_s, "rate_hz": rate_hz}
     (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=1, allow_nan=False))
     md = ["# Campaign results", "", f"{len(rows)} runs in {wall_s:.1f} s.  Record scales: "
-          + ", ".join(f"{k} {v:g}" for k, v in scales.items()), "", _acceptance_md(acc), "", _table2(rows), "",
-          _table3(rows), ""]
+          + ", ".join(f"{k} {v:g}" for k, v in scales.items()), ""]
+    if paper_rows:
+        md += [_acceptance_md(acc), "", _table2(paper_rows), "", _table3(paper_rows), ""]
+    if "accuracy" in acc:
+        md += [accuracy_md(acc["accuracy"]), ""]
     if figures:
-        md += ["### Figures", ""] + [f"![{p.stem}]({p.name})"
-                                     for p in _figures(rows + cold_rows, traces, out, 1.0 / rate_hz)]
+        made = _figures(paper_rows + cold_rows, traces, out, 1.0 / rate_hz) if paper_rows else []
+        made += _method_figures(rows, out, is_main)
+        md += ["### Figures", ""] + [f"![{p.stem}]({p.name})" for p in made]
     (out / "tables.md").write_text("\n".join(md) + "\n")
     return summary
+
+
+def _method_figures(rows, out: Path, is_main) -> list[Path]:
+    from controller.accuracy import figures as AF
+    by = {m: [r for r in rows if is_main(r, m)] for m in ("paper", "comp", "iter")}
+    made = []
+    if by["comp"] or by["iter"]:
+        made.append(AF.error_by_mass({m: v for m, v in by.items() if v}, out / "fig_accuracy_nrms_by_mass.png"))
+    if by["iter"]:
+        made.append(AF.error_vs_iteration(by["iter"], out / "fig_accuracy_error_vs_iteration.png"))
+    return made
 
 
 def _figures(rows, traces, out: Path, dt_s: float) -> list[Path]:

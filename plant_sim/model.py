@@ -45,8 +45,8 @@ X_Q, XD_Q, D_T, V_T, D_S, V_S, P_L = range(7)
 N_STATE = 7
 
 # Layout of the packed parameter vector handed to the compiled kernels.
-(_WQ, _ZQ, _KQ, _XLIM, _PS, _KC, _CTC, _AP, _CP, _MT, _K, _MS, _KS, _CS, _KSCALE) = range(15)
-_N_PARAM = 15
+(_WQ, _ZQ, _KQ, _XLIM, _PS, _KC, _CTC, _AP, _CP, _MT, _K, _MS, _KS, _CS, _KSCALE, _LINEAR) = range(16)
+_N_PARAM = 16
 
 
 @numba.njit(cache=True, fastmath=False)
@@ -61,6 +61,8 @@ def _derivative(x, u, p, dx):
     # Written sign-preserving so a transient |p_L| > p_s reverses flow instead of stalling it.
     arg = 1.0 - (pl if xq >= 0.0 else -pl) / p[_PS]
     root = math.sqrt(arg) if arg >= 0.0 else -math.sqrt(-arg)
+    if p[_LINEAR] != 0.0:
+        root = 1.0  # ablation study only: the orifice linearised about null load pressure
     q_l = p[_KQ] * xq * root - p[_KC] * pl
     dx[P_L] = p[_CP] * (q_l - p[_AP] * x[V_T] - p[_CTC] * pl)
     ks = p[_KS] * p[_KSCALE]
@@ -179,6 +181,7 @@ def pack_params(params: PlantParams, specimen_mass_kg: float) -> np.ndarray:
     p[_KS] = k_s
     p[_CS] = c_s
     p[_KSCALE] = 1.0
+    p[_LINEAR] = float(params.simulation.linear_orifice)
     return p
 
 

@@ -71,6 +71,9 @@ class Sensors:
 @dataclass(frozen=True, slots=True)
 class Simulation:
     substeps: int
+    #: 1 replaces the orifice law's square root by 1 (Q_L = k_q x_q - K_c p_L), for the
+    #: ablation study (plant_sim/params_variants.py); 0, the default, is Eq. 3.
+    linear_orifice: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -107,7 +110,8 @@ _SECTION_TYPES = {"hydraulics": Hydraulics, "valve": Valve, "table": Table,
                   "specimen": Specimen, "sensors": Sensors, "simulation": Simulation}
 # Values that may be zero (a noise-free or delay-free study is legitimate); all others must be > 0.
 _MAY_BE_ZERO = frozenset({"lvdt_noise_m", "accel_noise_m_s2", "dp_noise_pa", "delay_s", "leakage_m3_s_pa",
-                          "null_flow_pressure_m3_s_pa", "centring_stiffness_n_m", "damping_ratio"})
+                          "null_flow_pressure_m3_s_pa", "centring_stiffness_n_m", "damping_ratio",
+                          "linear_orifice"})
 
 
 def _entry_value(where: str, entry: Any) -> Any:

@@ -1,0 +1,160 @@
+"""The campaign's accuracy methods, one case at a time: ``comp`` and ``iter``.
+
+:func:`run_method` takes one :class:`controller.campaign.Case` (a plain, picklable value) and
+returns its summary row, so any executor can map it.  Per case, as a lab would do it:
+
+1. identify the closed loop with the case's own specimen mounted, on the case's plant
+   variant (:mod:`controller.accuracy.identify`), with a fresh sensor-noise seed;
+2. ``comp``: play the regularised-inverse drive once (:mod:`controller.accuracy.inverse`),
+   or, with ``Case.adaptive``, the same drive corrected online by the adaptive feedforward
+   (:mod:`controller.accuracy.adaptive`);
+   ``iter``: iterate the drive (:mod:`controller.accuracy.iterate`), each run with a fresh
+   seed; the row's metrics are those of the best run, ``iteration_nrms_pct`` every run's.
+
+Nothing is fitted to the test record: the identification signal is band-limited noise, and
+every parameter comes from ``controller/accuracy/params.toml``.  ``Case.damage`` lowers the
+specimen stiffness by 40 % halfway through the record.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import lru_cache
+
+import numpy as np
+
+from controller.accuracy.frf import FrequencyResponse
+from controller.accuracy.identify import identify
+from controller.accuracy.inverse import compensate
+from controller.accuracy.iterate import iterate
+from controller.accuracy.params import AccuracyParams, load_accuracy_params
+from controller.accuracy.seeds import run_seed
+from controller.runner import RunResult, run_case
+from drivers.sim import InProcessDriver
+from plant_sim.params_variants import variant
+
+#: Stiffness left after the damage of ``Case.damage`` (-40 %), applied at half the record.
+DAMAGE_STIFFNESS_SCALE = 0.6
+
+
+class NoComputationDelayDriver(InProcessDriver):
+    """The lockstep simulator with the command acting from the sample it was computed on.
+
+    For the ablation study only: a sampled controller cannot do this (it needs the sample
+    before it can compute), which is why the committed driver applies it one period later.
+    """
+
+    def _read(self, timeout_s):
+        if not self._first:
+            self._active_v = self._spool_command()
+        return super()._read(timeout_s)
+
+
+def make_driver(case, seed: int) -> InProcessDriver:
+    """The simulated rig of ``case`` (its plant variant and specimen) with sensor seed ``seed``."""
+    v = variant(case.plant)
+    cls = InProcessDriver if v.computation_delay else NoComputationDelayDriver
+    return cls(case.rate_hz, case.mass_kg, seed=seed, params=v.params())
+
+
+def build_case_controller(case, params: AccuracyParams | None = None):
+    from controller.api import build_controller
+    from controller.accuracy.retune import retuned_controller_params
+    ctrl_params = retuned_controller_params() if case.inner == "retuned" else None
+    return build_controller(case.controller, 1.0 / case.rate_hz, params=ctrl_params)
+
+
+def play(ctrl, drive: np.ndarray, driver, damage: bool) -> RunResult:
+    """Load ``drive`` and run it; with ``damage`` the specimen loses 40 % of its stiffness at
+    half the record."""
+    ctrl.load(drive)
+    if not damage:
+        return run_case(ctrl, driver, record_signals=False)
+    n = ctrl.n_samples
+    first = run_case(ctrl, driver, n_samples=n // 2, record_signals=False, recentre=False)
+    driver.plant.set_specimen_stiffness_scale(DAMAGE_STIFFNESS_SCALE)
+    return concat(first, run_case(ctrl, driver, record_signals=False))
+
+
+def concat(a: RunResult, b: RunResult) -> RunResult:
+    cat = np.concatenate
+    return RunResult(cat([a.t_s, b.t_s]), cat([a.desired_m_s2, b.desired_m_s2]), cat([a.disp_m, b.disp_m]),
+                     cat([a.acc_m_s2, b.acc_m_s2]), cat([a.dp_pa, b.dp_pa]), cat([a.valve_cmd_v, b.valve_cmd_v]),
+                     cat([a.signals, b.signals]), a.signal_names, {**a.meta, **b.meta},
+                     None if a.truth_acc_m_s2 is None else cat([a.truth_acc_m_s2, b.truth_acc_m_s2]))
+
+
+def identify_case(case, params: AccuracyParams) -> FrequencyResponse:
+    """The case's rig identified with its specimen mounted (see :func:`identify_specimen`)."""
+    return identify_specimen(case.controller, case.mass_kg, case.plant, case.inner, case.rate_hz, params)
+
+
+@lru_cache(maxsize=16)
+def identify_specimen(controller: str, mass_kg: float, plant: str, inner: str, rate_hz: float,
+                      params: AccuracyParams) -> FrequencyResponse:
+    """Identify one rig set-up: controller, specimen, plant variant, inner loop.
+
+    As in a lab, a set-up is identified once and its response used for every record run on
+    it; the result depends on the set-up only (its seed is ``"identify/mass/<set-up>/run"``),
+    so it is the same whichever worker process computes it first.
+    """
+    from controller.campaign import Case
+    case = Case("identify", mass_kg, controller, rate_hz=rate_hz, plant=plant, inner=inner)
+    ctrl = build_case_controller(case)
+    seed = run_seed("identify", mass_kg, f"{controller}:{plant}:{inner}", "run")
+    frf, _ = identify(ctrl, make_driver(case, seed), params.identification, rate_hz,
+                      {"rig": f"sim:{plant}", "specimen_mass_kg": mass_kg, "inner": inner,
+                       "sensor_seed": seed})
+    return frf
+
+
+def run_method(case, motion=None, params: AccuracyParams | None = None) -> dict:
+    """One comp or iter case (module docstring); returns its summary row."""
+    from controller.campaign import _prepared, recentre_columns
+    from controller.metrics import summarize
+
+    t0 = time.perf_counter()
+    params = params or load_accuracy_params()
+    if motion is None:
+        motion = _prepared(case.record, case.scale, case.rate_hz, case.records_dir)
+    desired = np.asarray(motion.acc_m_s2)
+    frf = identify_case(case, params)
+    ctrl = build_case_controller(case)
+    label = case.method + ("-adaptive" if case.adaptive else "") + ("-damage" if case.damage else "")
+    extra: dict = {}
+    if case.method == "comp":
+        seed = run_seed(case.record, case.mass_kg, label, "run")
+        if case.adaptive:
+            from controller.accuracy.adaptive import AdaptiveFeedforward
+            ctrl = AdaptiveFeedforward(ctrl, frf, params.inverse, params.adaptive)
+            res = play(ctrl, desired, make_driver(case, seed), case.damage)
+        else:
+            res = play(ctrl, compensate(desired, frf, params.inverse), make_driver(case, seed), case.damage)
+    elif case.method == "iter":
+        runs: dict[int, RunResult] = {}
+
+        def run_drive(drive, k):
+            runs[k] = play(ctrl, drive, make_driver(case, run_seed(case.record, case.mass_kg, label, k)),
+                           case.damage)
+            return runs[k].acc_m_s2
+
+        out = iterate(desired, frf, run_drive, params.inverse, params.iteration, scale=case.iteration_scale)
+        seed = run_seed(case.record, case.mass_kg, label, out.best_iteration)
+        res = runs[out.best_iteration]
+        if case.iteration_scale < 1.0:
+            seed = run_seed(case.record, case.mass_kg, label, "full")
+            res = play(ctrl, out.full_level_drive_m_s2, make_driver(case, seed), case.damage)
+        extra = {"iteration_nrms_pct": out.nrms_pct, "iteration_stopped": out.stopped,
+                 "best_iteration": out.best_iteration, "iteration_scale": case.iteration_scale}
+    else:
+        raise ValueError(f"unknown method {case.method!r}; choose paper, comp or iter")
+    dt = 1.0 / case.rate_hz
+    return {"record": case.record, "mass_kg": case.mass_kg, "controller": case.controller,
+            "method": case.method, "plant": case.plant, "inner": case.inner, "adaptive": case.adaptive,
+            "damage": case.damage, "scale": case.scale, "seed": seed, "cold_start": False,
+            **summarize(desired, res.acc_m_s2, dt, res.truth_acc_m_s2), **extra,
+            "frf_gain_1hz": frf.gain_at(1.0), "frf_gain_5hz": frf.gain_at(5.0),
+            "frf_peak_gain": float(np.max(np.abs(frf.h[(frf.f_hz > 10.0) & (frf.f_hz < 35.0)]))),
+            "peak_disp_m": float(np.max(np.abs(res.disp_m))),
+            "peak_valve_cmd_v": float(np.max(np.abs(res.valve_cmd_v))),
+            "duration_s": float(res.t_s[-1]), **recentre_columns(res), "wall_s": time.perf_counter() - t0}

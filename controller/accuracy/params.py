@@ -1,0 +1,92 @@
+"""Parameters of identification, compensation and iteration, read from ``params.toml``.
+
+The file holds every value with its reason; this module validates it into frozen
+dataclasses, with the error naming the file and the key (shared validator of
+:func:`plant_sim.params.parse_valued_sections`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+from plant_sim.params import ParamsError, parse_valued_sections, read_toml
+
+ACCURACY_PATH = Path(__file__).with_name("params.toml")
+
+
+@dataclass(frozen=True, slots=True)
+class IdentifyParams:
+    f_lo_hz: float
+    f_hi_hz: float
+    rms_m_s2: float
+    duration_s: float
+    segment_s: float
+    taper_s: float
+    seed: int
+
+
+@dataclass(frozen=True, slots=True)
+class InverseParams:
+    regularisation: float
+    max_gain: float
+    min_coherence: float
+    f_lo_hz: float
+    f_hi_hz: float
+    blend_ratio: float
+    pad_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class IterationParams:
+    alpha: float
+    iterations: int
+    divergence_growth: float
+    max_drive_ratio: float
+
+
+@dataclass(frozen=True, slots=True)
+class AdaptiveParams:
+    taps: int
+    lookahead: int
+    step_size: float
+    f_lo_hz: float
+    f_hi_hz: float
+
+
+@dataclass(frozen=True, slots=True)
+class InnerRetune:
+    k_af_v_per_m_s2: float
+
+
+@dataclass(frozen=True, slots=True)
+class AccuracyParams:
+    identification: IdentifyParams
+    inverse: InverseParams
+    iteration: IterationParams
+    adaptive: AdaptiveParams
+    inner_retune: InnerRetune
+
+    def with_changes(self, **sections) -> "AccuracyParams":
+        """Copy with fields replaced, e.g. ``with_changes(iteration={"alpha": 0.5})``."""
+        return AccuracyParams(**{f.name: dataclasses.replace(getattr(self, f.name), **sections.get(f.name, {}))
+                                 for f in dataclasses.fields(self)})
+
+
+_SECTIONS = {"identification": IdentifyParams, "inverse": InverseParams, "iteration": IterationParams,
+             "adaptive": AdaptiveParams, "inner_retune": InnerRetune}
+
+
+def load_accuracy_params(path: str | Path | None = None) -> AccuracyParams:
+    p = Path(path) if path is not None else ACCURACY_PATH
+    built = parse_valued_sections(read_toml(p, ParamsError), _SECTIONS, str(p))
+    out = AccuracyParams(**built)
+    i = out.identification
+    if not i.f_lo_hz < i.f_hi_hz:
+        raise ParamsError(f"{p}: identification.f_lo_hz must be below f_hi_hz")
+    if not 0.0 < out.iteration.alpha <= 1.0:
+        raise ParamsError(f"{p}: iteration.alpha must be in (0, 1], got {out.iteration.alpha}")
+    if out.adaptive.lookahead >= out.adaptive.taps:
+        raise ParamsError(f"{p}: adaptive.lookahead must be below adaptive.taps")
+    return out
