@@ -368,3 +368,38 @@ def test_missing_section_and_unreadable_file(tmp_path):
     bad.write_text("[hydraulics\npiston_area_m2 = 1\n")
     with pytest.raises(ParamsError, match=re.escape(str(bad))):
         load_plant_params(bad)
+
+
+# -- orifice law at loaded states (Eq. 3), against hand-computed flows ------------------------
+
+# Table 1 and params.toml values, written out so the reference does not read the model.
+_KQ, _PS, _KC, _CTC = 4.9745e-3, 21.0e6, 2.5e-11, 3.56e-11
+_AP, _CP = 0.011, 4.0 * 7.0e8 / 2.662e-3
+
+
+@pytest.mark.parametrize("x_q_v, p_l_pa, v_t_m_s, root", [
+    # arg = 1 - sign(x_q) p_L / p_s, root = sign(arg) sqrt(|arg|), worked by hand:
+    (5.0, 10.0e6, 0.1, math.sqrt(1.0 - 10.0 / 21.0)),       # loaded, flow into the pressurised side
+    (-5.0, 10.0e6, -0.1, math.sqrt(1.0 + 10.0 / 21.0)),     # opposing spool: drop p_s + p_L
+    (2.0, -15.0e6, 0.0, math.sqrt(1.0 + 15.0 / 21.0)),
+    (5.0, 25.0e6, 0.0, -math.sqrt(25.0 / 21.0 - 1.0)),      # |p_L| > p_s: the flow reverses
+    (-3.0, -30.0e6, 0.2, -math.sqrt(30.0 / 21.0 - 1.0)),    # |p_L| > p_s, other side
+])
+def test_pressure_derivative_is_the_square_root_orifice_law(x_q_v, p_l_pa, v_t_m_s, root):
+    x = np.zeros(N_STATE)
+    x[X_Q], x[P_L], x[V_T] = x_q_v, p_l_pa, v_t_m_s
+    dx = derivative(x, 0.0, pack_params(PARAMS, 0.0))
+    q_l = _KQ * x_q_v * root - _KC * p_l_pa
+    expected = _CP * (q_l - _AP * v_t_m_s - _CTC * p_l_pa)
+    assert dx[P_L] == pytest.approx(expected, rel=1e-12)
+    # Without the square root the flow would be k_q x_q (1 - ...) and differ by > 5 %.
+    q_lin = _KQ * x_q_v * (root * abs(root)) - _KC * p_l_pa
+    assert abs(dx[P_L] - _CP * (q_lin - _AP * v_t_m_s - _CTC * p_l_pa)) > 0.05 * abs(expected)
+
+
+def test_linear_orifice_variant_drops_the_square_root():
+    params = PARAMS.with_changes(simulation={"linear_orifice": 1})
+    x = np.zeros(N_STATE)
+    x[X_Q], x[P_L] = 5.0, 10.0e6
+    dx = derivative(x, 0.0, pack_params(params, 0.0))
+    assert dx[P_L] == pytest.approx(_CP * (_KQ * 5.0 - _KC * 10.0e6 - _CTC * 10.0e6), rel=1e-12)

@@ -1,0 +1,174 @@
+"""``shaketable identify``, ``shaketable iterate`` and ``shaketable ablate`` (offline, simulated rig).
+
+identify: band-limited noise through the controller with the specimen mounted; writes
+``frf.h5`` (f, H, coherence, provenance), ``frf.png`` and ``identify.json``.
+iterate: identify (or read ``--frf``), then iterate the drive of one record; writes
+``drive.h5`` (drive + desired, provenance), ``iterate.json`` and ``iterate.png``.
+ablate: see :mod:`controller.accuracy.ablate`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mass", type=float, default=0.0, help="specimen mass [kg] mounted on the table (default 0)")
+    p.add_argument("--controller", default="mrac+tvc", help="tvc-paper | tvc-tuned | mrac | mrac+tvc (default mrac+tvc)")
+    p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate [Hz] (default 1000)")
+    p.add_argument("--plant", default="committed",
+                   help="simulated plant variant (plant_sim/params_variants.py; default committed)")
+    p.add_argument("--inner", default="paper", choices=("paper", "retuned"),
+                   help="inner loop: paper gains, or retuned K_af = K_ar (controller/accuracy/params.toml)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    which = p.prog.split()[-1]
+    p.set_defaults(_which=which)
+    if which == "ablate":
+        from controller.accuracy.ablate import add_arguments as add_ablate
+        add_ablate(p)
+        return
+    _common(p)
+    if which == "identify":
+        p.add_argument("--rms", type=float, default=None, help="noise level [m/s^2 RMS] (default: params.toml)")
+        p.add_argument("--duration", type=float, default=None, help="noise duration [s] (default: params.toml)")
+        p.add_argument("--seed", type=int, default=1, help="sensor-noise seed of the run (default 1)")
+    else:
+        p.add_argument("--record", default="elcentro", help="motion name or file (default elcentro)")
+        p.add_argument("--records-dir", default=None, help="ground-motion folder (default ../shared/ground_motions)")
+        p.add_argument("--scale", type=float, default=1.0, help="record scale factor (default 1)")
+        p.add_argument("--frf", type=Path, default=None,
+                       help="frequency-response file from `shaketable identify` (default: identify first)")
+        p.add_argument("--iterations", type=int, default=None, help="number of iterations (default: params.toml)")
+        p.add_argument("--alpha", type=float, default=None, help="iteration gain (default: params.toml, 0.7)")
+        p.add_argument("--iteration-scale", type=float, default=1.0,
+                       help="run the iterations at this fraction of the amplitude, then the test at full level")
+
+
+def _case(args, record="identify", method="identify"):
+    from controller.campaign import Case
+    return Case(record, args.mass, args.controller, getattr(args, "scale", 1.0), args.rate_hz,
+                getattr(args, "records_dir", None), method=method, plant=args.plant, inner=args.inner)
+
+
+def _check(args) -> None:
+    from controller.api import CONTROLLER_KINDS
+    from controller.base import ControllerError
+    from plant_sim.params_variants import variant
+    if args.controller not in CONTROLLER_KINDS:
+        raise ControllerError(f"unknown controller {args.controller!r}; choose one of {', '.join(CONTROLLER_KINDS)}")
+    if args.mass < 0:
+        raise ValueError("--mass must be >= 0 kg")
+    variant(args.plant)
+    from controller.campaign_cli import _ensure_out_dir
+    _ensure_out_dir(args.out)
+
+
+def _identify(args) -> int:
+    from controller.accuracy import figures
+    from controller.accuracy.frf import save_frf
+    from controller.accuracy.identify import identify
+    from controller.accuracy.methods import build_case_controller, make_driver
+    from controller.accuracy.params import load_accuracy_params
+    from controller.metrics import json_safe
+
+    _check(args)
+    params = load_accuracy_params()
+    changes = {k: v for k, v in (("rms_m_s2", args.rms), ("duration_s", args.duration)) if v is not None}
+    if any(not v > 0 for v in changes.values()):
+        raise ValueError("--rms and --duration must be > 0")
+    ident = dataclasses.replace(params.identification, **changes)
+    case = _case(args)
+    frf, res = identify(build_case_controller(case), make_driver(case, args.seed), ident, args.rate_hz,
+                        {"rig": f"sim:{args.plant}", "specimen_mass_kg": args.mass, "inner": args.inner,
+                         "sensor_seed": args.seed})
+    save_frf(frf, args.out / "frf.h5")
+    figures.frequency_response({f"{args.controller}, {args.mass:.0f} kg": frf},
+                               f"closed loop, drive -> table acceleration ({args.plant} plant)", args.out / "frf.png")
+    summary = _frf_summary(frf)
+    summary.update(peak_disp_m=float(np.max(np.abs(res.disp_m))), recentre=res.meta.get("recentre"))
+    (args.out / "identify.json").write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False))
+    print(f"identified {args.controller} with {args.mass:.0f} kg: |H| {summary['gain_1hz']:.2f} at 1 Hz, "
+          f"{summary['gain_5hz']:.2f} at 5 Hz, peak {summary['peak_gain']:.2f} at {summary['peak_hz']:.1f} Hz; "
+          f"wrote {args.out}/frf.h5, frf.png, identify.json")
+    return 0
+
+
+def _frf_summary(frf) -> dict:
+    band = (frf.f_hz > 10.0) & (frf.f_hz < 35.0)
+    i = np.flatnonzero(band)[np.argmax(np.abs(frf.h[band]))]
+    return {"gain_1hz": frf.gain_at(1.0), "gain_2hz": frf.gain_at(2.0), "gain_5hz": frf.gain_at(5.0),
+            "peak_gain": float(abs(frf.h[i])), "peak_hz": float(frf.f_hz[i]),
+            "resolution_hz": float(frf.f_hz[1] - frf.f_hz[0]),
+            "min_coherence_0p1_30hz": float(frf.coherence[(frf.f_hz >= 0.1) & (frf.f_hz <= 30)].min()),
+            "provenance": frf.provenance}
+
+
+def _iterate(args) -> int:
+    from controller.accuracy.drivefile import DriveFile, save_drive
+    from controller.accuracy.frf import check_frf, load_frf
+    from controller.accuracy.iterate import iterate
+    from controller.accuracy.methods import build_case_controller, identify_specimen, make_driver, play
+    from controller.accuracy.params import load_accuracy_params
+    from controller.accuracy.seeds import run_seed
+    from controller.metrics import json_safe
+    from controller.motion import prepare, resolve
+
+    _check(args)
+    params = load_accuracy_params()
+    it = dataclasses.replace(params.iteration, **{k: v for k, v in (("iterations", args.iterations),
+                                                                     ("alpha", args.alpha)) if v is not None})
+    if not 0 < it.alpha <= 1 or it.iterations < 0:
+        raise ValueError("--alpha must be in (0, 1] and --iterations >= 0")
+    motion = prepare(resolve(args.record, args.records_dir), args.rate_hz, scale=args.scale)
+    if args.frf is not None:
+        frf = load_frf(args.frf)
+        check_frf(frf, rate_hz=args.rate_hz, rig=f"sim:{args.plant}", specimen_mass_kg=args.mass,
+                  controller=args.controller, origin=str(args.frf))
+    else:
+        frf = identify_specimen(args.controller, args.mass, args.plant, args.inner, args.rate_hz, params)
+    case = _case(args, motion.name, "iter")
+    ctrl = build_case_controller(case)
+
+    def run_drive(drive, k):
+        return play(ctrl, drive, make_driver(case, run_seed(motion.name, args.mass, "iter", k)), False).acc_m_s2
+
+    def show(k, e):
+        print(f"  iteration {k}: NRMS {e:.3f} %", flush=True)
+
+    out = iterate(motion.acc_m_s2, frf, run_drive, params.inverse, it, scale=args.iteration_scale, on_iteration=show)
+    prov = {"record": motion.name, "rig": f"sim:{args.plant}", "specimen_mass_kg": args.mass,
+            "controller": args.controller, "inner": args.inner, "method": "iter", "alpha": it.alpha,
+            "iteration_scale": args.iteration_scale, "iteration_nrms_pct": out.nrms_pct,
+            "best_iteration": out.best_iteration, "stopped": out.stopped}
+    save_drive(DriveFile(out.full_level_drive_m_s2, np.asarray(motion.acc_m_s2), args.rate_hz, prov),
+               args.out / "drive.h5")
+    summary = dict(prov)
+    if args.iteration_scale < 1.0:
+        from controller.metrics import nrms_time_pct
+        res = play(ctrl, out.full_level_drive_m_s2, make_driver(case, run_seed(motion.name, args.mass, "iter", "full")), False)
+        summary["full_level_nrms_pct"] = nrms_time_pct(motion.acc_m_s2, res.acc_m_s2)
+    (args.out / "iterate.json").write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False))
+    from controller.accuracy import figures
+    figures.error_vs_iteration([{"mass_kg": args.mass, "iteration_nrms_pct": out.nrms_pct}],
+                               args.out / "iterate.png", f"drive iteration, {motion.name}, {args.mass:.0f} kg")
+    print(f"{out.stopped} after {len(out.nrms_pct) - 1} iterations; best iteration {out.best_iteration} "
+          f"({min(out.nrms_pct):.3f} %)" + (f"; full level {summary['full_level_nrms_pct']:.3f} %"
+                                             if "full_level_nrms_pct" in summary else "")
+          + f"; wrote {args.out}/drive.h5, iterate.json, iterate.png")
+    return 0 if out.stopped == "completed" else 3
+
+
+def run(args: argparse.Namespace) -> int:
+    if args._which == "ablate":
+        from controller.accuracy.ablate import run as run_ablate
+        return run_ablate(args)
+    return _identify(args) if args._which == "identify" else _iterate(args)
