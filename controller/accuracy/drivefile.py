@@ -9,13 +9,13 @@ finite samples, and (given) the rate and the length of the motion it is meant fo
 
 from __future__ import annotations
 
-import datetime as _dt
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from controller.accuracy.frf import read_provenance, write_provenance
 
 DRIVE_KIND = "shaketable-drive"
 
@@ -37,11 +37,7 @@ def save_drive(df: DriveFile, path: str | Path) -> Path:
 
     p = Path(path)
     with h5py.File(p, "w") as f:
-        f.attrs["kind"] = DRIVE_KIND
-        f.attrs["rate_hz"] = df.rate_hz
-        f.attrs["created_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-        for k, v in df.provenance.items():
-            f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v)
+        write_provenance(f, DRIVE_KIND, df.rate_hz, df.provenance)
         f.create_dataset("drive_m_s2", data=df.drive_m_s2)
         f.create_dataset("desired_m_s2", data=df.desired_m_s2)
     return p
@@ -57,10 +53,8 @@ def load_drive(path: str | Path, *, rate_hz: float | None = None, n_samples: int
         with h5py.File(p, "r") as f:
             if f.attrs.get("kind") != DRIVE_KIND:
                 raise DriveFileError(f"{p}: not a drive file (kind {f.attrs.get('kind')!r})")
-            prov = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()
-                    if k not in ("kind", "rate_hz")}
             df = DriveFile(np.asarray(f["drive_m_s2"][()], dtype=float), np.asarray(f["desired_m_s2"][()], dtype=float),
-                           float(f.attrs["rate_hz"]), prov)
+                           float(f.attrs["rate_hz"]), read_provenance(f))
     except (OSError, KeyError) as exc:
         raise DriveFileError(f"{p}: not a readable drive file ({exc})") from None
     if df.drive_m_s2.ndim != 1 or df.drive_m_s2.shape != df.desired_m_s2.shape:

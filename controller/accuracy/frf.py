@@ -83,17 +83,26 @@ def estimate_h1(x: np.ndarray, y: np.ndarray, rate_hz: float, segment_s: float,
 
 
 # -- file ---------------------------------------------------------------------------------
+def write_provenance(f, kind: str, rate_hz: float, provenance: dict) -> None:
+    """HDF5 root attributes: kind, rate, creation time and provenance (non-scalars as JSON)."""
+    f.attrs["kind"] = kind
+    f.attrs["rate_hz"] = rate_hz
+    prov = {"created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), **provenance}
+    for k, v in prov.items():
+        f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v)
+
+
+def read_provenance(f) -> dict:
+    """The provenance attributes written by :func:`write_provenance` (without kind and rate)."""
+    return {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items() if k not in ("kind", "rate_hz")}
+
+
 def save_frf(frf: FrequencyResponse, path: str | Path) -> Path:
     import h5py
 
     p = Path(path)
-    prov = {"created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-            **frf.provenance}
     with h5py.File(p, "w") as f:
-        f.attrs["kind"] = FRF_KIND
-        f.attrs["rate_hz"] = frf.rate_hz
-        for k, v in prov.items():
-            f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v)
+        write_provenance(f, FRF_KIND, frf.rate_hz, frf.provenance)
         f.create_dataset("f_hz", data=frf.f_hz)
         f.create_dataset("H", data=frf.h)
         f.create_dataset("coherence", data=frf.coherence)
@@ -112,10 +121,8 @@ def load_frf(path: str | Path) -> FrequencyResponse:
         with h5py.File(p, "r") as f:
             if f.attrs.get("kind") != FRF_KIND:
                 raise FRFError(f"{p}: not a frequency-response file (kind {f.attrs.get('kind')!r})")
-            prov = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()
-                    if k not in ("kind", "rate_hz")}
             out = FrequencyResponse(f["f_hz"][()], f["H"][()], f["coherence"][()],
-                                    float(f.attrs["rate_hz"]), prov)
+                                    float(f.attrs["rate_hz"]), read_provenance(f))
     except (OSError, KeyError) as exc:
         raise FRFError(f"{p}: not a readable frequency-response file ({exc})") from None
     if not (out.f_hz.ndim == 1 and out.f_hz.shape == out.h.shape == out.coherence.shape
