@@ -18,6 +18,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tune": ("controller.tuning", "tune MRAC and TVC gains on the bare table with NAcc1 (differential evolution)"),
     "simulate": ("controller.campaign_cli", "run one record x mass x controller case offline"),
     "campaign": ("controller.campaign_cli", "run the paper's campaign: 10 motions x 5 masses x 4 controllers"),
+    "identify": ("controller.accuracy.cli", "identify the closed loop with the specimen mounted (white noise, H1, HDF5)"),
+    "iterate": ("controller.accuracy.cli", "iterate the drive of one record: identify, compensate, replay, correct"),
+    "ablate": ("controller.accuracy.cli", "ablation study: the campaign on plant variants, and the closed-loop response"),
     "sweep": ("controller.study.sweep", "robustness and comparison studies over plants, motions and controllers"),
     "report": ("controller.report", "metrics and figures from a run recording (HDF5)"),
     "serve": ("controller.service.main", "run the real-time controller service"),
@@ -66,7 +69,7 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     sub.required = True
     chosen = _first_word(argv)
     _add_table(sub, COMMANDS, chosen)
-    bench = sub.add_parser("bench", help="benchmarks (not tests): sim, loop, can, study",
+    bench = sub.add_parser("bench", help="benchmarks (not tests): sim, loop, can, study, console",
                            description="Benchmarks; each writes a JSON file.")
     bsub = bench.add_subparsers(dest="bench", metavar="WHAT")
     bsub.required = True

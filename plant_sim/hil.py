@@ -1,33 +1,42 @@
 """``shaketable plant-sim``: the hardware-in-the-loop plant simulator on a CAN transport.
 
 A process of its own that is the rig's CAN nodes (:mod:`plant_sim.nodes`: CiA 408 valve
-node 1, CiA 404 LVDT node 2 and accelerometer node 3 by default) around
-:class:`plant_sim.model.TablePlant`.
+node 1, CiA 404 LVDT node 2 and accelerometer node 3, CiA 401 hydraulics output node 4 by
+default) around :class:`plant_sim.model.TablePlant`.
 
 Per SYNC, in **lockstep** mode (one period per SYNC; deterministic, as fast as the transport
-allows), exactly the order of :class:`drivers.sim.InProcessDriver`:
+allows), exactly the order of :class:`drivers.sim.InProcessDriver` (both run
+:class:`plant_sim.sync.SyncStep`):
 
-1. advance the plant one period with the active spool command (not on the first SYNC);
-2. run the valve state machine on the latest RPDO and make the command active: the RPDO
-   setpoint if the valve is ACTIVE, else the hold setpoint 0x6314;
+1. advance the plant one period with the spool command the valve's state drives (the setpoint
+   made active at the previous SYNC, unless a fault reaction or NMT change acted since; not
+   on the first SYNC);
+2. run the valve state machine on the latest RPDO and make its setpoint the active one;
 3. sample the sensors (one ``TablePlant.sample()``);
 4. send the TPDOs: valve, LVDT, accelerometer.
 
 So a lockstep run in-process and one over CAN give bit-identical samples for one seed.  In
 **real-time** mode the plant advances on the simulator's own clock (absolute deadlines at
-the configured rate) and a SYNC does steps 2-4.  The session (plant reset, fault schedule
-restart) begins when the valve enters OPERATIONAL (NMT start).
+the configured rate), every step with the command the valve's present state drives, so a
+fault reaction (master lost, RPDO deadline) reaches the spool at once, SYNC or no SYNC; a
+SYNC does steps 2-4.  The session (plant reset, fault schedule restart) begins when the valve
+enters OPERATIONAL (NMT start).
+
+Only classical 11-bit data frames with a consistent DLC are CANopen objects
+(:meth:`HilSimulator.handle_frame`); remote, 29-bit, CAN FD, error and foreign frames are
+counted and ignored.
 
 Losing the master's heartbeat (valve object 0x1016) is the valve's fault reaction to the hold
-setpoint.  In lockstep mode, where time only moves with SYNC, the simulator then runs the
-plant on its own clock for ``free_run_s`` so the table comes to rest as a real one would.
+setpoint, and the hydraulics output's to its error value (supply off).  In lockstep mode,
+where time only moves with SYNC, the simulator then runs the plant on its own clock for
+``free_run_s`` so the table comes to rest as a real one would.
 
 Config (TOML)::
 
     [transport]  interface = "remote", channel = "ws://127.0.0.1:PORT/", bitrate = 1000000
     [plant]      rate_hz = 1000, seed = 0, specimen_mass_kg = 0.0, params = "" (path)
     [hil]        mode = "lockstep" | "realtime", valve_node_id = 1, lvdt_node_id = 2,
-                 accel_node_id = 3, fault_seed = 0, free_run_s = 10.0
+                 accel_node_id = 3, dio_node_id = 4 (0 = none), fault_seed = 0, free_run_s = 10.0
     [[faults]]   see plant_sim.faults
 
 Command-line options override the file.  On start the process prints one JSON line
@@ -55,8 +64,9 @@ from drivers.base import DriverOpenError
 from drivers.canopen import protocol as P
 from plant_sim import faults as F
 from plant_sim.model import D_T, V_T, X_Q, TablePlant
-from plant_sim.nodes import SensorNode, Transmitter, ValveNode
+from plant_sim.nodes import DigitalOutputNode, SensorNode, Transmitter, ValveNode
 from plant_sim.params import load_plant_params
+from plant_sim.sync import SyncStep
 
 _log = logging.getLogger(__name__)
 
@@ -66,7 +76,7 @@ _SECTIONS = {
     "plant": {"rate_hz": 1000.0, "seed": 0, "specimen_mass_kg": 0.0, "params": ""},
     "hil": {"mode": "lockstep", "valve_node_id": P.DEFAULT_VALVE_NODE_ID,
             "lvdt_node_id": P.DEFAULT_LVDT_NODE_ID, "accel_node_id": P.DEFAULT_ACCEL_NODE_ID,
-            "fault_seed": 0, "free_run_s": 10.0},
+            "dio_node_id": P.DEFAULT_DIO_NODE_ID, "fault_seed": 0, "free_run_s": 10.0},
 }
 
 
@@ -137,7 +147,7 @@ class HilSimulator(Transmitter):
     def __init__(self, bus, plant: TablePlant, mode: str = "lockstep",
                  valve_node_id: int = P.DEFAULT_VALVE_NODE_ID, lvdt_node_id: int = P.DEFAULT_LVDT_NODE_ID,
                  accel_node_id: int = P.DEFAULT_ACCEL_NODE_ID, faults: list | None = None,
-                 fault_seed: int = 0, free_run_s: float = 10.0):
+                 fault_seed: int = 0, free_run_s: float = 10.0, dio_node_id: int = P.DEFAULT_DIO_NODE_ID):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}")
         self.bus = bus
@@ -150,14 +160,19 @@ class HilSimulator(Transmitter):
                                serial=0x5E000000 | lvdt_node_id, fault_seed=fault_seed)
         self.accel = SensorNode("accel", accel_node_id, P.EDS_ACCEL, wire.encode_acc, self,
                                 serial=0x5E000000 | accel_node_id, fault_seed=fault_seed)
-        self.nodes = (self.valve, self.lvdt, self.accel)
+        # The plant starts at its rated supply.  A hydraulics node powers up with its output off
+        # (CiA 401); a session (NMT start) runs from the supply its output says, so with one on
+        # the bus the supply is unloaded until a master switches it on.
+        self.supply_on = True
+        self.dio = DigitalOutputNode(dio_node_id, self, self._set_supply, serial=0x5E000000 | dio_node_id,
+                                     fault_seed=fault_seed) if dio_node_id else None
+        self.nodes = (self.valve, self.lvdt, self.accel) + ((self.dio,) if self.dio else ())
         self.schedule = F.FaultSchedule(faults or [])
         self._later: list[tuple[float, object]] = []
         self.bus_off = False
         self._stop = threading.Event()
         self._session = False
-        self._first = True
-        self._active_v = 0.0
+        self._sync = SyncStep(plant)
         self._sync_count = 0
         self._sync_counter_last = 0
         self._t_session = 0.0
@@ -165,9 +180,13 @@ class HilSimulator(Transmitter):
         self._free_run_until = 0.0
         self.wake = _Stats()
         self.counters = {"sync": 0, "sync_gap": 0, "sync_bad_dlc": 0, "ticks": 0, "ticks_skipped": 0,
-                         "unknown_cob_id": 0, "frames_rx": 0, "sessions": 0, "master_lost": 0}
+                         "unknown_cob_id": 0, "frames_rx": 0, "sessions": 0, "master_lost": 0,
+                         "rtr_frames": 0, "extended_frames": 0, "fd_frames": 0, "error_frames": 0,
+                         "bad_dlc": 0}
         self._handlers: dict[int, object] = {P.COB_NMT: self._on_nmt, P.COB_SYNC: self._on_sync,
                                              P.COB_RPDO1_BASE + valve_node_id: self.valve.on_rpdo}
+        if self.dio:
+            self._handlers[P.COB_RPDO1_BASE + dio_node_id] = self.dio.on_rpdo
         for n in self.nodes:
             self._handlers[P.COB_SDO_RX_BASE + n.node_id] = (lambda node: lambda m: node.on_sdo(m.data))(n)
         v = self.valve.store
@@ -213,21 +232,47 @@ class HilSimulator(Transmitter):
         """Serve the bus until :meth:`stop` (or a transport failure)."""
         self.boot()
         recv = self.bus.recv
-        handlers = self._handlers
         while not self._stop.is_set():
             now = time.monotonic()
             wait = self._next_deadline(now) - now
             msg = recv(0.05 if wait > 0.05 else (wait if wait > 0 else 0.0))
             if msg is not None:
-                self.counters["frames_rx"] += 1
-                h = handlers.get(msg.arbitration_id)
-                if h is not None and not msg.is_error_frame and not self.bus_off:
-                    h(msg)
-                elif msg.arbitration_id & ~0x7F == P.COB_HEARTBEAT_BASE and msg.dlc == 1:
-                    self.valve.on_heartbeat(msg.arbitration_id & 0x7F, time.monotonic())
-                elif not self.bus_off:
-                    self.counters["unknown_cob_id"] += 1
+                self.handle_frame(msg)
             self._housekeeping(time.monotonic())
+
+    def handle_frame(self, msg) -> None:
+        """One received frame.  Only classical 11-bit data frames with a consistent DLC are
+        CANopen objects here; everything else (remote, 29-bit, CAN FD, error frames, a DLC that
+        disagrees with the data) is counted and ignored, as is a COB-ID no node consumes."""
+        c = self.counters
+        c["frames_rx"] += 1
+        if msg.is_error_frame:
+            c["error_frames"] += 1
+            return
+        if msg.is_remote_frame:
+            c["rtr_frames"] += 1  # CiA 301 uses no RTR here: never data, never a heartbeat
+            return
+        if msg.is_extended_id:
+            c["extended_frames"] += 1
+            return
+        if msg.is_fd:
+            c["fd_frames"] += 1
+            return
+        if msg.dlc != len(msg.data):
+            c["bad_dlc"] += 1
+            return
+        if self.bus_off:
+            return  # a bus-off controller takes no part in bus traffic
+        cob = msg.arbitration_id
+        h = self._handlers.get(cob)
+        if h is not None:
+            h(msg)
+        elif cob & ~0x7F == P.COB_HEARTBEAT_BASE and cob != P.COB_HEARTBEAT_BASE and len(msg.data) == 1:
+            now = time.monotonic()
+            for n in self.nodes:
+                n.on_heartbeat(cob & 0x7F, now)
+        else:
+            c["unknown_cob_id"] += 1
 
     def _next_deadline(self, now: float) -> float:
         t = min(n.next_hb_t for n in self.nodes)
@@ -248,9 +293,11 @@ class HilSimulator(Transmitter):
             if now >= n.next_hb_t:
                 n.send_heartbeat(now)
         self.valve.check_rpdo(now)
+        if self.dio:
+            self.dio.check_master(now)
         if self.valve.check_master(now):
             self.counters["master_lost"] += 1
-            if self.mode == "lockstep":
+            if self.mode == "lockstep" and self._session:
                 self._free_run_until = now + self.free_run_s
                 self._next_tick = now
         if now >= self._next_tick:
@@ -268,16 +315,21 @@ class HilSimulator(Transmitter):
             self.counters["ticks_skipped"] += n - 10
             n = 10
         free_running = self.mode == "lockstep"
+        valve = self.valve
         for _ in range(n):
-            if free_running:
-                self._active_v = wire.decode_valve(self.valve.valve_command_counts())
-            self.plant.advance(self._active_v)
+            # The valve's own state drives the spool on every step, so a fault reaction
+            # (master lost, RPDO deadline) reaches the physics at once, SYNC or no SYNC.
+            valve.complete_fault_reaction(now)
+            self.plant.advance(wire.decode_valve(valve.spool_command_counts()))
             self.counters["ticks"] += 1
         if free_running:
             d, a, _ = self.plant.sample()
             self.lvdt.sample(d)
             self.accel.sample(a)
         self._next_tick += self.period_s * (1 + int(late / self.period_s))
+
+    def _latch_valve_command(self) -> float:
+        return wire.decode_valve(self.valve.valve_command_counts())
 
     # -- frames --------------------------------------------------------------------------
     def _on_nmt(self, msg) -> None:
@@ -298,13 +350,14 @@ class HilSimulator(Transmitter):
         self.counters["sessions"] += 1
         self.plant.reset()
         for n in self.nodes:
-            n.reset_application()  # clears the nodes' fault flags ...
+            n.clear_hil_faults()  # clears the nodes' fault flags ...
             n.store.reset(P.OD_FAULTS, P.OD_FAULTS)  # ... and their fault objects
+        if self.dio:
+            self._set_supply(self.dio.output)
         self.bus_off = False
         self.schedule.restart()
         self._session = True
-        self._first = True
-        self._active_v = 0.0
+        self._sync.reset()
         self._sync_count = 0
         self._t_session = now
         self._free_run_until = 0.0
@@ -326,12 +379,11 @@ class HilSimulator(Transmitter):
         if self._free_run_until and self.mode == "lockstep":
             return  # the master was lost: time is the simulator's own until a new NMT start
         plant = self.plant
-        if self.mode == "lockstep":
-            if not self._first:
-                plant.advance(self._active_v)
-            self._first = False
-        self._active_v = wire.decode_valve(self.valve.valve_command_counts())
-        d, a, p = plant.sample()
+        valve = self.valve
+        # The period that ends now ran on what the valve's state drives (the setpoint made
+        # active at the last SYNC, unless a fault reaction or NMT change has acted since).
+        self._sync.active_v = wire.decode_valve(valve.spool_command_counts())
+        d, a, p = self._sync(self._latch_valve_command, advance=self.mode == "lockstep")
         self._sync_count += 1
         if self.schedule.specs:
             for spec in self.schedule.due(self._sync_count, time.monotonic() - self._t_session):
@@ -350,10 +402,17 @@ class HilSimulator(Transmitter):
         _log.warning("HIL fault %s on %s (node %d) at SYNC %d", spec.kind, role, node.node_id, self._sync_count)
         node.store.set(P.OD_FAULTS, sub, raw)
 
+    def _set_supply(self, output: int) -> None:
+        """The hydraulics output of the DO node (bit 0: supply on) drives the power unit."""
+        on = bool(output & P.DO_HYDRAULICS_ON)
+        if on != self.supply_on:
+            self.supply_on = on
+            self.set_hydraulics(on)
+
     def set_hydraulics(self, on: bool) -> None:
         """The power unit behind the simulated rig: off unloads the plant's supply
-        (:meth:`TablePlant.set_hydraulics`), on restores the rated supply.  For the CAN object
-        that models the hydraulics-off output; runs in the simulator's thread."""
+        (:meth:`TablePlant.set_hydraulics`), on restores the rated supply.  Driven by the
+        CiA 401 hydraulics output node; runs in the simulator's thread."""
         self.plant.set_hydraulics(on)
         _log.warning("HIL hydraulics %s at SYNC %d", "on" if on else "off", self._sync_count)
 
@@ -361,7 +420,8 @@ class HilSimulator(Transmitter):
         return {"mode": self.mode, **self.counters, "wake_latency": self.wake.summary(),
                 "supply_pressure_pa": self.plant.supply_pressure_pa,
                 "nodes": {n.role: dict(n.counters, nmt_state=int(n.nmt_state)) for n in self.nodes},
-                "valve_state": self.valve.state.name}
+                "valve_state": self.valve.state.name, "valve_fault": self.valve.fault_reason,
+                "supply_on": self.supply_on}
 
 
 class HilProcess:
@@ -458,7 +518,8 @@ def build(cfg: dict):
     bus = open_bus(tr["interface"], tr["channel"], tr["bitrate"])
     h = cfg["hil"]
     sim = HilSimulator(bus, plant, h["mode"], int(h["valve_node_id"]), int(h["lvdt_node_id"]),
-                       int(h["accel_node_id"]), cfg["faults"], int(h["fault_seed"]), float(h["free_run_s"]))
+                       int(h["accel_node_id"]), cfg["faults"], int(h["fault_seed"]), float(h["free_run_s"]),
+                       int(h["dio_node_id"]))
     return bus, sim
 
 

@@ -5,8 +5,11 @@
 
 const G = 9.80665;
 const WINDOW_S = 10;               // scrolling window of the live plots [s]
+const PLOT_HEIGHT = 215;           // [px] per live plot
 const API = {"X-Shaketable": "1"};
 const $ = (id) => document.getElementById(id);
+// Text from the service or from file names goes into markup only escaped.
+const esc = (v) => String(v ?? "").replace(/[&<>"']/g, (c) => ({"&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;"}[c]));
 
 const live = {
   status: null, telemetry: null, pending: [], drawnAt: [], trips: [],
@@ -16,7 +19,7 @@ const live = {
 };
 // Telemetry-to-screen latency, read by `shaketable bench console`: the service's publication
 // time (time_s) and the bridge's receipt (rx_s) against the next animation frame after the draw.
-window.consoleStats = {latency_ms: [], bridge_ms: [], frames: 0, samples: 0};
+window.consoleStats = {latency_ms: [], bridge_ms: [], draw_ms: [], frames: 0, samples: 0};
 window.consolePages = window.consolePages || [];   // extension pages (server.EXTENSIONS)
 
 // ---- formatting ------------------------------------------------------------------------
@@ -43,10 +46,10 @@ const xWindow = (u, min, max) => (max === null || !isFinite(max)) ? [0, WINDOW_S
 
 function plot(el, title, yLabel, series, extra) {
   const opts = Object.assign({
-    title, width: el.clientWidth || 800, height: 160,
+    title, width: el.clientWidth || 800, height: PLOT_HEIGHT,
     scales: {x: {time: false, range: xWindow}, y: {range: ySafe}},
     legend: {live: false},
-    axes: [{label: "time [s]"}, {label: yLabel, size: 70}],
+    axes: [{label: "time [s]", space: 50}, {label: yLabel, size: 62, space: 24}],
     series: [{label: "time [s]"}].concat(series),
   }, extra || {});
   return new uPlot(opts, [[]].concat(series.map(() => [])), el);
@@ -63,10 +66,10 @@ function makeCharts() {
     [{label: "valve command", stroke: "#8e44ad", width: 1}, limitSeries("+command limit"), limitSeries("−command limit")]);
   charts.force = plot($("plot-force"), "Actuator force (piston area × ΔP)", "force [kN]",
     [{label: "actuator force", stroke: "#e07a00", width: 1}, limitSeries("+force limit"), limitSeries("−force limit")]);
-  charts.gains = plot($("plot-gains"), "Adaptive gains (relative to their value at the start of the run)", "gain / start value",
+  charts.gains = plot($("plot-gains"), "Adaptive gains (relative to their start value)", "gain / start value [1]",
     [{label: "K_p displacement", stroke: "#1f77b4"}, {label: "K_p velocity", stroke: "#2ca02c"}, {label: "K_u", stroke: "#d62728"}]);
   window.addEventListener("resize", () => {
-    for (const c of Object.values(charts)) c.setSize({width: c.root.parentElement.clientWidth, height: 170});
+    for (const c of Object.values(charts)) c.setSize({width: c.root.parentElement.clientWidth, height: PLOT_HEIGHT});
   });
 }
 
@@ -138,6 +141,7 @@ function frame() {
   if (st.latency_ms.length > 20000) { st.latency_ms.splice(0, 10000); st.bridge_ms.splice(0, 10000); }
   live.drawnAt = [];
   if (live.pending.length) {
+    const t0 = performance.now();
     for (const m of live.pending) ingest(m.data);
     st.samples += live.pending.length;
     live.drawnAt = live.pending;
@@ -146,6 +150,8 @@ function frame() {
     draw();
     panel();
     st.frames += 1;
+    st.draw_ms.push(performance.now() - t0);
+    if (st.draw_ms.length > 20000) st.draw_ms.splice(0, 10000);
   }
   requestAnimationFrame(frame);
 }
@@ -171,7 +177,7 @@ function panel() {
   if (d.state) setState(d.state);
   $("p-valve-mode").textContent = s.valve_mode || "–";
   const h = s.hydraulics;
-  $("p-hydraulics").textContent = h ? (h.off_output ? "OFF (interlock output)" : String(h.on)) : "–";
+  $("p-hydraulics").textContent = h ? (h.off_output ? "OFF (interlock output)" : String(h.output)) : "–";
   const ld = s.loaded;
   $("p-loaded").textContent = ld ? `${ld.record}, ×${fmt(ld.scale, 2)}, ${fmt(ld.mass_kg, 0)} kg, ${ld.controller}` : "nothing loaded";
   const run = s.run;
@@ -210,7 +216,7 @@ function panel() {
 
 function tripItem(tr) {
   const vals = tr.values ? Object.entries(tr.values).map(([k, v]) => `${k} = ${typeof v === "number" ? v.toPrecision(4) : v}`).join(", ") : "";
-  return `<li data-cause="${tr.cause}"><b>${tr.cause}</b> ${tr.tier ? `(${tr.tier})` : ""} ${tr.message || ""}${vals ? ` [${vals}]` : ""}</li>`;
+  return `<li data-cause="${esc(tr.cause)}"><b>${esc(tr.cause)}</b> ${tr.tier ? `(${esc(tr.tier)})` : ""} ${esc(tr.message)}${vals ? ` [${esc(vals)}]` : ""}</li>`;
 }
 
 // ---- websocket -------------------------------------------------------------------------------
@@ -299,13 +305,13 @@ async function getJson(url) {
 }
 
 // ---- loading with the feasibility preview ------------------------------------------------------
-let previewChart = null, previewTimer = null;
+let previewChart = null, previewTimer = null, previewSeq = 0;
 async function loadRecords() {
   const sel = $("load-record");
   if (sel.options.length) return;
   try {
     const recs = await getJson("/api/records");
-    sel.innerHTML = recs.map((r) => `<option value="${r.name}" ${r.available ? "" : "disabled"}>${r.label}${r.available ? "" : " — file missing"}</option>`).join("");
+    sel.innerHTML = recs.map((r) => `<option value="${esc(r.name)}" ${r.available ? "" : "disabled"}>${esc(r.label)}${r.available ? "" : " — file missing"}</option>`).join("");
     const first = recs.find((r) => r.available);
     if (first) sel.value = first.name;
     if (live.status && live.status.specimen_mass_kg !== undefined) $("load-mass").value = live.status.specimen_mass_kg;
@@ -318,9 +324,15 @@ function schedulePreview() { clearTimeout(previewTimer); previewTimer = setTimeo
 async function preview() {
   const q = new URLSearchParams({record: $("load-record").value, scale: $("load-scale").value, mass_kg: $("load-mass").value});
   $("preview-verdict").textContent = "computing the preview…"; $("preview-verdict").className = "verdict";
+  // Only the newest request is shown: an older answer arriving late must not replace it.
+  const mine = ++previewSeq;
   let p;
   try { p = await getJson(`/api/preview?${q}`); }
-  catch (err) { $("preview-verdict").textContent = err.message; $("preview-verdict").className = "verdict bad"; return; }
+  catch (err) {
+    if (mine === previewSeq) { $("preview-verdict").textContent = err.message; $("preview-verdict").className = "verdict bad"; }
+    return;
+  }
+  if (mine !== previewSeq) return;
   const v = $("preview-verdict");
   v.textContent = (p.feasible ? "Feasible: " : "NOT feasible: ") + p.message + (p.enforced ? "" : " (the service does not enforce this check)");
   v.className = "verdict " + (p.feasible ? "ok" : "bad");
@@ -328,8 +340,8 @@ async function preview() {
   const units = {m: ["mm", 1000, 1], "m/s": ["m/s", 1, 3], N: ["kN", 0.001, 1]};
   $("preview-table").tBodies[0].innerHTML = p.checks.map((c) => {
     const [u, k, dg] = units[c.unit] || [c.unit, 1, 3];
-    return `<tr class="${c.ok ? "" : "over"}" data-quantity="${c.quantity}"><td>${c.quantity}</td><td>${fmt(c.demand * k, dg)} ${u}</td>` +
-           `<td>${fmt(c.allowed * k, dg)} ${u}</td><td>${fmt(c.limit * k, dg)} ${u} (${c.parameter})</td><td>${c.ok ? "ok" : "EXCEEDED"}</td></tr>`;
+    return `<tr class="${c.ok ? "" : "over"}" data-quantity="${esc(c.quantity)}"><td>${esc(c.quantity)}</td><td>${fmt(c.demand * k, dg)} ${u}</td>` +
+           `<td>${fmt(c.allowed * k, dg)} ${u}</td><td>${fmt(c.limit * k, dg)} ${u} (${esc(c.parameter)})</td><td>${c.ok ? "ok" : "EXCEEDED"}</td></tr>`;
   }).join("");
   const el = $("plot-preview");
   if (previewChart) previewChart.destroy();
@@ -342,16 +354,19 @@ async function preview() {
     axes: [{label: "time [s]"}, {label: "acceleration [g]", size: 70}, {label: "displacement [mm]", side: 1, scale: "mm", grid: {show: false}, size: 70}],
     series: [{label: "time [s]"}, {label: "desired acceleration", stroke: "#1f77b4"},
              {label: "table displacement", stroke: "#2a9d8f", scale: "mm"},
-             Object.assign(limitSeries("±stroke rating"), {scale: "mm"})],
+             Object.assign(limitSeries("+stroke rating"), {scale: "mm"}),
+             Object.assign(limitSeries("−stroke rating"), {scale: "mm"})],
   }, mergeTraces(a, d, stroke), el);
   el.dataset.record = p.record;
+  el.dataset.scale = String(p.scale);
 }
 
 function mergeTraces(a, d, strokeMm) {
   // Both traces come from the same sample grid and the same decimation buckets; align on a's time.
   const n = Math.min(a.t_s.length, d.t_s.length);
   const t = a.t_s.slice(0, n);
-  return [t, a.y.slice(0, n).map((v) => v / G), d.y.slice(0, n).map((v) => 1000 * v), new Array(n).fill(strokeMm)];
+  return [t, a.y.slice(0, n).map((v) => v / G), d.y.slice(0, n).map((v) => 1000 * v),
+          new Array(n).fill(strokeMm), new Array(n).fill(strokeMm === null ? null : -strokeMm)];
 }
 
 function wireLoad() {
@@ -371,8 +386,8 @@ async function loadRuns() {
   try {
     const runs = await getJson("/api/runs");
     $("runs").tBodies[0].innerHTML = runs.map((r) =>
-      `<tr data-run="${r.name}"><td>${r.started_utc || r.modified_utc}</td><td>${r.record ?? "?"}</td><td>${r.controller ?? "?"}</td>` +
-      `<td>${fmt(r.mass_kg, 0)}</td><td>${r.end_reason ?? (r.error || "in progress")}</td><td>${(r.trips || []).map((t) => t.cause).join(", ")}</td></tr>`).join("");
+      `<tr data-run="${esc(r.name)}"><td>${esc((r.started_utc || r.modified_utc || "").replace("T", " ").slice(0, 19))}</td><td>${esc(r.record ?? "?")}</td><td>${esc(r.controller ?? "?")}</td>` +
+      `<td>${fmt(r.mass_kg, 0)}</td><td>${esc(r.end_reason ?? (r.error || "in progress"))}</td><td>${esc((r.trips || []).map((t) => t.cause).join(", "))}</td></tr>`).join("");
     for (const tr of $("runs").tBodies[0].rows) tr.addEventListener("click", () => openRun(tr.dataset.run));
   } catch (err) { say(`runs: ${err.message}`, false); }
 }
@@ -390,11 +405,11 @@ async function openRun(name) {
     ["peak error", `${fmt(m.peak_error_pct, 2)} %`], ["convergence time", `${fmt(m.convergence_s, 2)} s`],
     ["peak displacement", `${fmt(1000 * m.peak_disp_m, 1)} mm`], ["peak valve command", `${fmt(m.peak_valve_cmd_v, 2)} V`],
     ["samples", `${m.samples} (${fmt(m.duration_s, 1)} s)`], ["ended", `${m.end_reason}${m.complete ? "" : " (file did not end cleanly)"}`]];
-  $("report-metrics").tBodies[0].innerHTML = rows.map(([k, v]) => `<tr><td>${k}</td><td>${v}</td></tr>`).join("");
+  $("report-metrics").tBodies[0].innerHTML = rows.map(([k, v]) => `<tr><td>${k}</td><td>${esc(v)}</td></tr>`).join("");
   $("report-trips").innerHTML = r.trips.length ? r.trips.map(tripItem).join("") : `<li class="none">none</li>`;
-  $("report-figures").innerHTML = r.figures.map((f) => `<img alt="${f}" src="/api/runs/${encodeURIComponent(name)}/figure/${f}">`).join("");
+  $("report-figures").innerHTML = r.figures.map((f) => `<img alt="${esc(f)}" src="/api/runs/${encodeURIComponent(name)}/figure/${encodeURIComponent(f)}">`).join("");
   const sel = $("report-channel");
-  sel.innerHTML = r.channels.map((c) => `<option>${c}</option>`).join("");
+  sel.innerHTML = r.channels.map((c) => `<option>${esc(c)}</option>`).join("");
   sel.value = r.channels.includes("acc_m_s2") ? "acc_m_s2" : r.channels[0];
   sel.onchange = () => plotChannel(name, sel.value);
   plotChannel(name, sel.value);
