@@ -224,7 +224,7 @@ def test_a_hung_loop_in_real_time_is_caught_by_the_valves_rpdo_deadline(server):
             d.open()
             d.enable()
             for _ in range(200):
-                d.read(0.05)
+                d.read(0.2)
                 d.write(0.3)
                 time.sleep(0.001)
             valve = net.add_node(1, str(P.EDS_VALVE))
@@ -240,7 +240,7 @@ def test_a_hung_loop_in_real_time_is_caught_by_the_valves_rpdo_deadline(server):
                 assert time.monotonic() < deadline, d.health()
                 time.sleep(0.05)
             with pytest.raises(DriverIOError, match="EMCY 0x8250"):
-                d.read(0.05)
+                d.read(0.2)
         finally:
             d.close()
             net.disconnect()

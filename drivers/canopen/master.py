@@ -557,6 +557,7 @@ class CanOpenDriver(Driver):
                     raise DriverIOError(silent)
                 if mask == 0:
                     self.counters["timeouts"] += 1
+                    self.valve_sv.check()  # a known valve fault is the cause to report, not the timeout
                     raise DriverTimeout(f"no TPDO within {timeout_s * 1e3:.1f} ms of SYNC {self._sync_counter}")
             self.valve_sv.check()
             dio = self.dio
