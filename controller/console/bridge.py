@@ -169,8 +169,13 @@ class ServiceBridge:
             if msg is not None:
                 topic = msg.topic.decode("ascii", "replace")
                 kind = topic.split(".", 1)[0]
+                data = msg.data
+                if kind == "telemetry":
+                    # Every controller signal rides along; the page shows the gains, which
+                    # the service already copies out, so the rest is not sent to the page.
+                    data = {k: v for k, v in data.items() if k != "signals"}
                 self._emit({"kind": kind, "topic": topic, "seq": msg.seq, "time_s": msg.time_s,
-                            "rx_s": time.time(), "data": json_safe(msg.data)})
+                            "rx_s": time.time(), "data": json_safe(data)})
             if time.monotonic() >= next_status:
                 next_status = time.monotonic() + STATUS_PERIOD_S
                 # A missing reply ends this session; the outer loop reconnects and re-syncs.

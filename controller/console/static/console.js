@@ -15,7 +15,7 @@ const live = {
   status: null, telemetry: null, pending: [], drawnAt: [], trips: [],
   t: [], accDes: [], accMeas: [], dispMm: [], valve: [], forceKn: [],
   gKpD: [], gKpV: [], gKu: [], g0: null,
-  nrms: {run: null, sumSq: 0, n: 0, peak: 0},
+  nrms: {run: null, sumSq: 0, n: 0, peak: 0}, panelAt: 0,
 };
 // Telemetry-to-screen latency, read by `shaketable bench console`: the service's publication
 // time (time_s) and the bridge's receipt (rx_s) against the next animation frame after the draw.
@@ -148,7 +148,8 @@ function frame() {
     live.pending = [];
     trim();
     draw();
-    panel();
+    // The numbers change faster than anyone reads them: the panel (DOM, layout) at 5 Hz.
+    if (now - live.panelAt > 200) { panel(); live.panelAt = now; }
     st.frames += 1;
     st.draw_ms.push(performance.now() - t0);
     if (st.draw_ms.length > 20000) st.draw_ms.splice(0, 10000);
@@ -305,7 +306,7 @@ async function getJson(url) {
 }
 
 // ---- loading with the feasibility preview ------------------------------------------------------
-let previewChart = null, previewTimer = null, previewSeq = 0;
+let previewChart = null, previewTimer = null, previewSeq = 0, previewKey = null;
 async function loadRecords() {
   const sel = $("load-record");
   if (sel.options.length) return;
@@ -323,13 +324,16 @@ function schedulePreview() { clearTimeout(previewTimer); previewTimer = setTimeo
 
 async function preview() {
   const q = new URLSearchParams({record: $("load-record").value, scale: $("load-scale").value, mass_kg: $("load-mass").value});
+  // The same inputs as the preview shown (or on its way) would give the same answer.
+  if (q.toString() === previewKey) return;
+  previewKey = q.toString();
   $("preview-verdict").textContent = "computing the preview…"; $("preview-verdict").className = "verdict";
   // Only the newest request is shown: an older answer arriving late must not replace it.
   const mine = ++previewSeq;
   let p;
   try { p = await getJson(`/api/preview?${q}`); }
   catch (err) {
-    if (mine === previewSeq) { $("preview-verdict").textContent = err.message; $("preview-verdict").className = "verdict bad"; }
+    if (mine === previewSeq) { $("preview-verdict").textContent = err.message; $("preview-verdict").className = "verdict bad"; previewKey = null; }
     return;
   }
   if (mine !== previewSeq) return;
