@@ -87,6 +87,10 @@ def test_lockstep_run_over_can_records_what_the_in_process_run_records(bus_serve
         c_can, core = service({"backend": "can", "can": can_table(bus_server.url)})
         last, rec = one_run(c_can, desired)
         assert core.driver.health()["backend"] == "can"
+        # The valve's CiA 408 state, its fault reason and the hydraulics output reach `status`.
+        drv = c_can.check("status")["driver"]
+        assert drv["valve_state"] in ("DISABLED", "HOLD", "ACTIVE") and drv["valve_fault"] is None
+        assert drv["valve_local"] is False and drv["hydraulics"] == "on"
     assert ref_last["end_reason"] == last["end_reason"] == "completed"
     n = len(desired)
     run = rec["state"] == rec["attrs"]["state_codes"]["RUNNING"]
@@ -191,7 +195,7 @@ def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_r
             while valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_FREE_RUNNING].raw != 1:
                 assert time.monotonic() < deadline, "the valve never noticed the lost controller"
                 time.sleep(0.05)
-            assert valve.sdo[0x6041].raw == P.ValveState.FAULT.status_word   # fault reaction: hold
+            assert valve.sdo[0x6041].raw == P.ValveState.FAULT_HOLD.status_word   # fault reaction: hold
             time.sleep(1.0)
             vel = [valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw for _ in range(5)]
             assert max(abs(v) for v in vel) < 2000        # < 2 mm/s: the table is at rest
