@@ -83,6 +83,7 @@ def _one_line_error(argv, capsys, word):
     ["sweep", "--spec", "deploy/studies/robustness.toml", "--limit", "1"],
     ["bench", "sim", "--skip-campaign", "--steps", "10"],
     ["bench", "study", "--cases", "1"],
+    ["ablate", "--records", "nacc1", "--masses", "0"],
 ])
 def test_jobs_below_one_refused_everywhere(command, jobs, tmp_path, capsys, monkeypatch):
     from conftest import REPO_ROOT
