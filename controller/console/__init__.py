@@ -11,5 +11,7 @@ the limits and the paths it shows come from the service's replies and publicatio
 * :mod:`~controller.console.server` -- the aiohttp application (page, websocket, JSON API);
 * :mod:`~controller.console.cli` -- ``shaketable console`` and its security rule;
 * :mod:`~controller.console.bench` -- ``shaketable bench console``, latency to the screen;
+* :mod:`~controller.console.harness` -- a real service, console and Chromium for the browser
+  tests, the bench and :mod:`~controller.console.shots` (the README's screenshots);
 * ``static/`` -- the page; ``static/vendor/`` -- uPlot (MIT, see its licence file).
 """
