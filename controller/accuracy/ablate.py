@@ -23,13 +23,13 @@ KINDS = ("mrac+tvc", "tvc-paper")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    import os
+    from controller.study.executor import add_executor_arguments
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--records-dir", default=None, help="ground-motion folder (default ../shared/ground_motions)")
     p.add_argument("--records", default=None, help="comma-separated subset of motions (default: all ten)")
     p.add_argument("--masses", default=None, help="comma-separated masses in kg (default: 0,600,2500,7500,10000)")
     p.add_argument("--variants", default=None, help="comma-separated plant variants (default: the ablation sequence)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: every core)")
+    add_executor_arguments(p)
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate [Hz] (default 1000)")
 
 
@@ -62,16 +62,16 @@ def run(args: argparse.Namespace) -> int:
     records = _parse_list(args.records, _paper_motions(), "--records", allowed=_paper_motions())
     masses = _parse_list(args.masses, MASSES_KG, "--masses", float)
     variants = _parse_list(args.variants, ABLATION, "--variants", allowed=tuple(VARIANTS))
-    if args.jobs < 1:
-        raise ValueError("--jobs must be >= 1")
+    from controller.study.executor import executor_from_args
+    executor = executor_from_args(args)
     _ensure_out_dir(args.out)
     t0 = time.perf_counter()
     scales = record_scales(records, args.rate_hz, args.records_dir, max(masses))
     cases = [Case(rec, m, kind, scales[rec], args.rate_hz, args.records_dir, plant=v)
              for v in variants for rec in records for m in masses for kind in KINDS]
     print(f"ablate: {len(variants)} variants x {len(records)} motions x {len(masses)} masses x {len(KINDS)} "
-          f"controllers = {len(cases)} runs on {args.jobs} workers", flush=True)
-    rows = run_cases(cases, args.jobs)
+          f"controllers = {len(cases)} runs on {executor.describe()}", flush=True)
+    rows = run_cases(cases, executor=executor)
     medians = {v: {k: _medians([r for r in rows if r["plant"] == v and r["controller"] == k]) for k in KINDS}
                for v in variants}
     params = load_accuracy_params()
