@@ -141,7 +141,9 @@ def test_load_preview_arm_start_stop_abort(page, timer_stack):
     _state(page, "ARMED")
     _confirm(page, "#btn-start")
     _state(page, "RUNNING")
-    # The plots update: the newest sample's time moves on, and the panel shows progress.
+    # The plots update: the newest sample's time moves on, and the panel shows progress.  The
+    # sim plant's clock restarts with the run, so the start time is read from a run sample.
+    page.wait_for_function("document.getElementById('plots').dataset.lastState === 'RUNNING'")
     t0 = float(page.get_attribute("#plots", "data-last-t") or "0")
     page.wait_for_function(f"Number(document.getElementById('plots').dataset.lastT) > {t0 + 1.0}")
     assert int(page.get_attribute("#plots", "data-points")) > 20

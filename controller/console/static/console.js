@@ -128,6 +128,7 @@ function draw() {
   }
   $("plots").dataset.points = String(n);
   $("plots").dataset.lastT = n ? String(t[n - 1]) : "";
+  $("plots").dataset.lastState = live.telemetry ? live.telemetry.state : "";
 }
 
 function frame() {
