@@ -45,8 +45,9 @@ class NoComputationDelayDriver(InProcessDriver):
     """
 
     def _read(self, timeout_s):
-        if not self._first:
-            self._active_v = self._spool_command()
+        # Latch the command written since the last sample before the SYNC advances the plant
+        # (on the first SYNC the plant does not advance, so this changes nothing there).
+        self.sync.active_v = self._spool_command()
         return super()._read(timeout_s)
 
 
