@@ -386,8 +386,10 @@ def test_a_client_without_the_handshake_is_closed_and_the_bus_goes_on(hub):
 
 # -- the HIL simulator and canopen over unixcan ----------------------------------------------
 def master(channel: str, **kw) -> CanOpenDriver:
+    # A generous heartbeat timeout: node loss is not under test here, and a loaded machine
+    # may leave the simulator unscheduled for a few hundred milliseconds.
     return CanOpenDriver(interface="unixcan", channel=channel, lockstep=True, heartbeat_period_ms=25,
-                         heartbeat_timeout_ms=300, **kw)
+                         heartbeat_timeout_ms=3000, **kw)
 
 
 def test_lockstep_hil_over_unixcan_is_bit_identical_to_in_process(hub):
