@@ -585,27 +585,13 @@ def _ready_json(marker: str) -> Callable[[str], dict | None]:
     return match
 
 
-def _set_fifo(pid: int, priority: int, all_threads: bool = False) -> None:
-    """SCHED_FIFO ``priority`` for the main thread of ``pid`` (the simulator's event loop,
-    which answers every SYNC), or for each of its threads still on the normal scheduler,
-    where permitted (it narrows the timing spread; the demo runs without).
-
-    ``all_threads`` is for the service: its loop thread shares the GIL with the recorder and
-    operator threads, and a GIL holder preempted by unrelated load on a busy machine would
-    hold the real-time loop up with it.  Below the loop's priority, those threads cannot
-    delay the loop themselves; threads they start later inherit the policy."""
-    tids = [pid]
-    if all_threads:
-        try:
-            tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-        except OSError:
-            pass
-    for tid in tids:
-        try:
-            if tid == pid or os.sched_getscheduler(tid) == os.SCHED_OTHER:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-        except (OSError, AttributeError):
-            pass
+def _set_fifo(pid: int, priority: int) -> None:
+    """SCHED_FIFO for the main thread of ``pid`` -- the simulator's event loop, which answers
+    every SYNC -- where permitted (it only narrows the timing spread; the demo runs without)."""
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):
+        pass
 
 
 # -- the demo -------------------------------------------------------------------------------
@@ -738,8 +724,6 @@ def _operate(args: argparse.Namespace, console: Console, run_dir: Path, record_a
     cmd_ep, tel_ep = ready.get("command_endpoint"), ready.get("telemetry_endpoint")
     if not (isinstance(cmd_ep, str) and isinstance(tel_ep, str)):
         raise DemoError(f"service_ready names no endpoints: {ready}")
-    if args.realtime:
-        _set_fifo(service.pid, REALTIME_PRIORITY - 10, all_threads=True)
     op = Operator(cmd_ep, tel_ep)
     result["operator"] = op
     state = op.sub.snapshot.state if op.sub.snapshot is not None else "?"

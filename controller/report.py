@@ -95,10 +95,11 @@ def write_report(path: Path, out: Path) -> dict:
     t = rec["t_s"] - rec["t_s"][0]
     sig = rec["signals"]
     gains = {k: sig[k] for k in ADAPTIVE if k in sig} if kind in ("mrac", "mrac+tvc") else None
-    tr = {"t_s": t, "desired_m_s2": rec["desired_acc_m_s2"], "acc_m_s2": bridge_missing(rec["acc_m_s2"])[0]}
+    acc = bridge_missing(rec["acc_m_s2"])[0]  # the figures' metrics see what the summary sees
+    tr = {"t_s": t, "desired_m_s2": rec["desired_acc_m_s2"], "acc_m_s2": acc}
     limits = a.get("safety_limits") or {}
     command_limit_v = ((a.get("controller_params") or {}).get("mrac") or {}).get("command_limit_v")
-    figs = [F.run_overview(t, rec["desired_acc_m_s2"], rec["acc_m_s2"], rec["disp_m"], rec["valve_cmd_v"],
+    figs = [F.run_overview(t, rec["desired_acc_m_s2"], acc, rec["disp_m"], rec["valve_cmd_v"],
                            title, out / "overview.png", gains, stroke_m=limits.get("stroke_m"),
                            command_limit_v=command_limit_v),
             F.spectra({kind: tr}, dt_s, title, out / "spectra.png"),
