@@ -11,7 +11,8 @@ drift back over tens of seconds, and the operator cannot start the next test fro
   velocity gain A_p / k_q and displacement feedback.
 
 It is a plain object with no I/O, stepped like a controller (measurements in, volts out), so
-the offline runner and the service's loop can run the same object after the motion.
+the offline runner and the service's loop can run the same object after the motion
+(:func:`recentre_for` builds it for a driver; the loop steps it once per STOPPING cycle).
 Parameters: ``controller/params/recentre.toml``.
 """
 
@@ -79,3 +80,11 @@ class Recentre:
         r, rd = quintic_path(self.x0_m, self.k * self.dt_s, self.params.path_s)
         self.k += 1
         return self.k_vel_v_per_m_s * rd + self.params.k_disp_v_m * (r - disp_m)
+
+
+def recentre_for(driver, dt_s: float, params: RecentreParams | None = None) -> Recentre:
+    """A :class:`Recentre` for the rig behind ``driver``: the simulator's plant parameters
+    when the driver has them, else the committed rig description (a real rig's valve flow
+    gain and piston area)."""
+    from plant_sim.params import load_plant_params
+    return Recentre(getattr(driver, "params", None) or load_plant_params(), dt_s, params)

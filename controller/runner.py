@@ -102,11 +102,9 @@ def recentre_table(driver: Driver, disp_m: float, dt_s: float) -> dict:
     Returns the start and final displacement [m], and ``settled_s``: the time after the
     motion from which |x| stayed within the tolerance (None if it never did).
     """
-    from controller.recentre import Recentre
-    from plant_sim.params import load_plant_params
+    from controller.recentre import recentre_for
 
-    params = getattr(driver, "params", None) or load_plant_params()
-    rc = Recentre(params, dt_s)
+    rc = recentre_for(driver, dt_s)
     rc.start(disp_m)
     tol = rc.params.tolerance_m
     settled_k = None

@@ -25,6 +25,7 @@ import threading
 import time
 from typing import Any, Callable
 
+from controller.recentre import recentre_for
 from controller.service.clocks import ClockPolicy, make_clock
 from controller.service.clocks.realtime import apply_realtime
 from controller.service.lifecycle import MOVING, Lifecycle, State
@@ -67,7 +68,10 @@ class ControlLoop(RequestHandling):
         self.rt = (sched_fifo_priority, tuple(cpu_affinity), mlockall)
         self.max_consecutive_overruns = int(max_consecutive_overruns)
         self.read_timeout_s = read_timeout_s or self.clock.default_read_timeout_s()
-        self.ramp = StopRamp(stop_ramp_s, stop_settle_s, rate_hz)
+        # The return to centre after a run (end of motion, operator stop): the offline
+        # runner's object, built here off the real-time path.
+        self.ramp = StopRamp(stop_ramp_s, stop_settle_s, rate_hz,
+                             recentre_for(driver, 1.0 / self.rate_hz))
         self.post_trip_cycles = int(round(post_trip_s * rate_hz))
         self.safety = SafetyActions(interlock_action, self._emit)
         self.telemetry_period_ns = int(1e9 / telemetry_rate_hz)
@@ -207,7 +211,10 @@ class ControlLoop(RequestHandling):
         u = 0.0
         a_ref = 0.0
         if moving:
-            if s is not None:
+            if s is not None and self.ramp.recentring:
+                # Returning to centre: the Recentre commands the valve, the reference is 0.
+                u = self.ramp.recentre.step(s.disp_m)
+            elif s is not None:
                 ctrl = run.controller
                 k = ctrl.k
                 scale = self.ramp.ref_scale
@@ -267,11 +274,12 @@ class ControlLoop(RequestHandling):
         state = self.lifecycle.state
         if state is State.RUNNING:
             if run.controller.done:
-                # End of the motion: nothing left to ramp, settle at zero reference then hold.
+                # End of the motion: nothing left to ramp; back to centre, then hold.
                 run.end_reason = run.end_reason or "completed"
-                self._enter_stopping(0.0)
+                self._enter_stopping(0.0, recentre=True)
         elif state is State.STOPPING:
-            if self.ramp.step():
+            s = self.last_sample
+            if self.ramp.step(s.disp_m if s is not None else 0.0):
                 self.safety.hold(self.driver)
                 self._transition(State.ARMED, "stop complete")
                 self._finish_pending = True
@@ -362,8 +370,12 @@ class ControlLoop(RequestHandling):
                 self.run.end_reason = reason
             self._enter_stopping(self.ramp.ref_scale, reason)
 
-    def _enter_stopping(self, from_scale: float, why: str = "end of motion") -> None:
-        self.ramp.begin(from_scale)
+    def _enter_stopping(self, from_scale: float, why: str = "end of motion",
+                        recentre: bool = False) -> None:
+        """Ramp the reference down from ``from_scale``, settle, then hold; with
+        ``recentre`` (end of motion, operator stop, not a safety program stop) the table
+        is brought back to centre before the hold (:class:`StopRamp`)."""
+        self.ramp.begin(from_scale, recentre)
         self._transition(State.STOPPING, why)
 
     def _close_driver(self) -> None:

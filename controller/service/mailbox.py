@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.recentre import recentre_for
 from controller.service.lifecycle import MOVING, IllegalTransition, State, check_command
 from controller.service.recorder import Recording
 from controller.service.supervisor import Cause, Supervisor, cause_names
@@ -130,6 +131,9 @@ class RequestHandling:
                 if state is State.ARMED:
                     swap.driver.hold()
                 self.driver = swap.driver
+                rc = self.ramp.recentre
+                if rc is not None:  # the return to centre uses the new rig's valve and piston
+                    self.ramp.recentre = recentre_for(swap.driver, rc.dt_s, rc.params)
             self.supervisor = swap.supervisor
             self._trips_reported = 0
         elif op == "start":
@@ -137,7 +141,7 @@ class RequestHandling:
         elif op == "stop":
             if self.run is not None:
                 self.run.end_reason = "stopped"
-            self._enter_stopping(self.ref_scale, "operator stop")
+            self._enter_stopping(self.ref_scale, "operator stop", recentre=True)
         elif op == "abort":
             sup = self.supervisor
             sup.external(Cause.OPERATOR_ABORT, sup.last_t_s, "operator abort",
@@ -186,7 +190,7 @@ class RequestHandling:
         self.telemetry.new_run(self._runs, tuple(run.controller.SIGNALS))
         run.trips0 = len(self.supervisor.trips)
         run.start_cycle = self.cycle
-        self.ramp.ref_scale = 1.0
+        self.ramp.reset()
         self._post_trip_left = -1
         self.rows.begin(run.recording, time.monotonic_ns())
         self._transition(State.RUNNING, "start", run_id=run.run_id)

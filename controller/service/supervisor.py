@@ -501,23 +501,45 @@ class StopRamp:
     """PROGRAM_STOP: the reference scale ramps from where it is to zero over ``ramp_s``, the
     controller keeps controlling at zero reference for ``settle_s``, then the valve holds.
 
-    :meth:`step` runs once per STOPPING cycle and returns True on the cycle the valve must
-    go to HOLD (the loop then calls :meth:`SafetyActions.hold`).
+    With a ``recentre`` object (:class:`controller.recentre.Recentre`) and ``begin(...,
+    recentre=True)`` (end of motion, operator stop), the table is first brought back to
+    centre: after the ramp and the settle, :attr:`recentring` is True for the Recentre's
+    ``n_samples`` cycles, during which the loop commands the Recentre instead of the
+    controller.  At the end of a motion the reference is already zero and the prepared
+    motion ends at rest, so the return starts at once, as after an offline run
+    (:func:`controller.runner.run_case`).
+
+    :meth:`step` runs once per STOPPING cycle, with that cycle's displacement, and returns
+    True on the cycle the valve must go to HOLD (the loop then calls
+    :meth:`SafetyActions.hold`).
     """
 
-    __slots__ = ("ramp_step", "settle_cycles", "ref_scale", "_settle_left")
+    __slots__ = ("ramp_step", "settle_cycles", "ref_scale", "recentre", "recentring",
+                 "_settle_left", "_recentre_next")
 
-    def __init__(self, ramp_s: float, settle_s: float, rate_hz: float):
+    def __init__(self, ramp_s: float, settle_s: float, rate_hz: float, recentre: Any = None):
         self.ramp_step = 1.0 / (ramp_s * rate_hz)
         self.settle_cycles = int(round(settle_s * rate_hz))
         self.ref_scale = 1.0
+        self.recentre = recentre
+        self.recentring = False
         self._settle_left = 0
+        self._recentre_next = False
 
-    def begin(self, from_scale: float) -> None:
+    def begin(self, from_scale: float, recentre: bool = False) -> None:
         self.ref_scale = from_scale
-        self._settle_left = self.settle_cycles
+        self.recentring = False
+        self._recentre_next = recentre and self.recentre is not None
+        # Nothing ramped (end of motion) and a return to follow: no settle before it.
+        self._settle_left = 0 if self._recentre_next and from_scale <= 0.0 else self.settle_cycles
 
-    def step(self) -> bool:
+    def reset(self) -> None:
+        """A new run: full reference, no stop in progress."""
+        self.ref_scale = 1.0
+        self.recentring = False
+        self._recentre_next = False
+
+    def step(self, disp_m: float = 0.0) -> bool:
         if self.ref_scale > 0.0:
             r = self.ref_scale - self.ramp_step
             self.ref_scale = r if r > 1e-12 else 0.0
@@ -525,6 +547,14 @@ class StopRamp:
         if self._settle_left > 0:
             self._settle_left -= 1
             return False
+        if self._recentre_next:
+            self._recentre_next = False
+            self.recentre.start(disp_m)
+            self.recentring = True
+            return False
+        if self.recentring and not self.recentre.done:
+            return False
+        self.recentring = False
         return True
 
 
