@@ -14,6 +14,7 @@ import pytest
 from controller.recentre import load_recentre_params
 from controller.service.client import OperatorClient
 from controller.service.recorder import read_recording
+from test_hil_service import wait_run_end
 
 TOL_M = 1e-3          # |x| counts as centred below this
 BUDGET_S = 5.0        # ... from this long after the motion on
@@ -29,24 +30,16 @@ def service(operator_service):
     return make
 
 
-def wait_run_end(client: OperatorClient, run_id: str, timeout_s: float = 120.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        last = client.check("status").get("last_run") or {}
-        if last.get("run_id") == run_id:
-            return last
-        assert time.monotonic() < deadline, "run did not end"
-        time.sleep(0.05)
-
-
-def run_to_end(client: OperatorClient, mass_kg: float, stop_at_k: int = 0) -> tuple[dict, dict]:
+def run_to_end(client: OperatorClient, mass_kg: float, stop_at_k: int = 0,
+               command: str = "stop") -> tuple[dict, dict]:
+    """Run the default motion with mrac+tvc; with ``stop_at_k``, send ``command`` there."""
     client.check("load", record="default", mass_kg=mass_kg, controller="mrac+tvc")
     client.check("arm")
     run_id = client.check("start")["run_id"]
     if stop_at_k:
         while (client.check("status").get("run") or {}).get("k", 0) < stop_at_k:
             time.sleep(0.005)
-        client.check("stop")
+        client.check(command)
     last = wait_run_end(client, run_id)
     return last, read_recording(last["recording"])
 
@@ -95,16 +88,8 @@ def test_an_operator_stop_mid_run_also_recentres(service):
 
 
 def test_an_abort_holds_where_the_table_is(service):
-    client = service()
-    client.check("load", record="default", mass_kg=0.0, controller="mrac+tvc")
-    client.check("arm")
-    run_id = client.check("start")["run_id"]
-    while (client.check("status").get("run") or {}).get("k", 0) < 6000:
-        time.sleep(0.005)
-    client.check("abort")
-    last = wait_run_end(client, run_id)
+    last, rec = run_to_end(service(), 0.0, stop_at_k=6000, command="abort")
     assert last["end_reason"].startswith("interlock:")
-    rec = read_recording(last["recording"])
     state = rec["state"]
     assert not np.any(state == codes(rec)["STOPPING"])      # no ramp, no return
     fault = np.flatnonzero(state == codes(rec)["FAULT"])
