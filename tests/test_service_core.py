@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import structlog
 
+from controller.recentre import load_recentre_params
 from controller.service.config import parse_config, to_dict
 from controller.service.core import CommandError, ServiceCore
 from controller.service.lifecycle import State
@@ -89,8 +90,8 @@ def test_a_run_records_every_channel_with_units_and_provenance(make_core):
     assert result["end_reason"] == "completed" and result["trips"] == []
     rec = read_recording(result["recording"])
     n = desired.size
-    settle = int(core.config.safety.stop_settle_s * RATE_HZ)
-    assert rec["t_s"].size == n + settle + 1
+    # after the motion, the return to centre (controller/recentre.py) is recorded too
+    assert rec["t_s"].size == n + round(load_recentre_params().duration_s * RATE_HZ)
     for name, unit, _dtype, _desc in CHANNELS:
         assert rec[name].size == rec["t_s"].size, name
         assert rec["units"][name] == unit, name
@@ -189,7 +190,9 @@ def test_graceful_stop_ramps_the_reference_then_holds(make_core):
     assert ramp[0] == 1.0 and np.all(np.diff(ramp) <= 0) and ramp[-1] == 0.0
     n_ramp = int(np.count_nonzero((ramp > 0) & (ramp < 1)))
     assert abs(n_ramp - 0.5 * RATE_HZ) <= 2
-    assert int(np.count_nonzero(ramp == 0.0)) == pytest.approx(0.1 * RATE_HZ, abs=2)
+    # at zero reference: the settle, then the return to centre, then the hold
+    assert int(np.count_nonzero(ramp == 0.0)) == pytest.approx(
+        (0.1 + load_recentre_params().duration_s) * RATE_HZ, abs=2)
     # the reference given to the controller is the motion times the ramp
     k = np.flatnonzero(stopping)
     np.testing.assert_allclose(rec["desired_acc_m_s2"][k], rec["motion"]["desired_acc_m_s2"][k] * ramp)

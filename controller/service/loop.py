@@ -375,7 +375,8 @@ class ControlLoop(RequestHandling):
         """Ramp the reference down from ``from_scale``, settle, then hold; with
         ``recentre`` (end of motion, operator stop, not a safety program stop) the table
         is brought back to centre before the hold (:class:`StopRamp`)."""
-        self.ramp.begin(from_scale, recentre)
+        s = self.last_sample
+        self.ramp.begin(from_scale, recentre, s.disp_m if s is not None else 0.0)
         self._transition(State.STOPPING, why)
 
     def _close_driver(self) -> None:

@@ -526,12 +526,20 @@ class StopRamp:
         self._settle_left = 0
         self._recentre_next = False
 
-    def begin(self, from_scale: float, recentre: bool = False) -> None:
+    def begin(self, from_scale: float, recentre: bool = False, disp_m: float = 0.0) -> None:
+        """Start a stop from ``from_scale``; ``disp_m`` is where the table is now."""
         self.ref_scale = from_scale
         self.recentring = False
         self._recentre_next = recentre and self.recentre is not None
-        # Nothing ramped (end of motion) and a return to follow: no settle before it.
-        self._settle_left = 0 if self._recentre_next and from_scale <= 0.0 else self.settle_cycles
+        self._settle_left = self.settle_cycles
+        if self._recentre_next and from_scale <= 0.0:
+            # Nothing to ramp (end of motion): the return starts on the next cycle.
+            self._start_recentre(disp_m)
+
+    def _start_recentre(self, disp_m: float) -> None:
+        self._recentre_next = False
+        self.recentre.start(disp_m)
+        self.recentring = True
 
     def reset(self) -> None:
         """A new run: full reference, no stop in progress."""
@@ -544,13 +552,11 @@ class StopRamp:
             r = self.ref_scale - self.ramp_step
             self.ref_scale = r if r > 1e-12 else 0.0
             return False
-        if self._settle_left > 0:
+        if self._settle_left > 0 and not self.recentring:
             self._settle_left -= 1
             return False
         if self._recentre_next:
-            self._recentre_next = False
-            self.recentre.start(disp_m)
-            self.recentring = True
+            self._start_recentre(disp_m)
             return False
         if self.recentring and not self.recentre.done:
             return False
