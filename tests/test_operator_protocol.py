@@ -95,7 +95,7 @@ def test_integer_numbers_are_widened_to_float():
     (pack(req(cmd="get-params")), P.ErrorCode.UNKNOWN_COMMAND),   # the wire spelling is get_params
     (pack(req(args={"x": 1})), P.ErrorCode.BAD_ARGS),
     (pack(req(cmd="load", args={"desired_acc_m_s2": 0.5})), P.ErrorCode.BAD_ARGS),
-    (pack(req(cmd="load", args={"desired_acc_m_s2": [0.0] * 7001})), P.ErrorCode.BAD_ARGS),
+    (pack(req(cmd="load", args={"desired_acc_m_s2": [0.5] * 8000})), P.ErrorCode.OVERSIZE),
     (pack(req(cmd="load", args={"record": ""})), P.ErrorCode.BAD_ARGS),
     (pack(req(cmd="load", args={"record": 5})), P.ErrorCode.BAD_ARGS),
     (pack(req(cmd="load", args={"record": "x" * 300})), P.ErrorCode.BAD_ARGS),
@@ -312,8 +312,18 @@ def test_the_protocol_document_covers_the_schema():
     assert f"MAX_FRAME_BYTES = {P.MAX_FRAME_BYTES}" in doc
     missing = [name for name in (
         [f"`{c}`" for c in P.COMMANDS]
-        + [f"`{a.name}`" for c in P.COMMANDS.values() for a in c.args]
+        + [f"`{a}`" for c in P.COMMANDS.values() for a in c.arg_names]
         + [f"`{e.value}`" for e in P.ErrorCode]
         + [f"`{t.decode()}`" for t in P.TOPICS]
         + [f"`{f}`" for f in P.TELEMETRY_FIELDS]) if name not in doc]
     assert not missing, f"docs/OPERATOR_PROTOCOL.md does not mention {missing}"
+
+
+def test_the_documents_command_table_is_the_command_tables():
+    from pathlib import Path
+
+    from controller.service import commands
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "OPERATOR_PROTOCOL.md").read_text()
+    block = doc.split("<!-- commands:begin", 1)[1].split("-->", 1)[1].split("<!-- commands:end -->")[0]
+    assert block.strip() == commands.reference_markdown(), \
+        "docs/OPERATOR_PROTOCOL.md §4: paste `python -m controller.service.commands`"

@@ -142,7 +142,8 @@ def test_nan_measurement_interlocks_in_the_same_cycle(rig):
     assert rec["state"][k_nan] == codes["FAULT"]
     assert rec["valve_mode"][k_nan] == rec["attrs"]["valve_mode_codes"]["hold"]
     trip = result["trips"][0]
-    assert trip["cause"] == "sensor_nan" and math.isnan(trip["values"]["acc_m_s2"])
+    # NaN reaches the operator as nil (JSON null), never as NaN.
+    assert trip["cause"] == "sensor_nan" and trip["values"]["acc_m_s2"] is None
     # From the next SYNC on the spool is commanded to the hold set-point, whatever the controller said.
     drv = core.drivers[-1]
     assert all(v == 0.0 for v in drv.spool_v[k_nan + 1:])

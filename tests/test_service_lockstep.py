@@ -143,14 +143,17 @@ def test_lockstep_at_higher_rates_equals_the_campaign_at_that_rate(service, rate
     np.testing.assert_allclose(rec["acc_m_s2"][:n], ref["acc_m_s2"][:n], rtol=0, atol=1e-9)
 
 
-def test_a_text_record_loads_over_zeromq_with_units_and_dt(service, tmp_path):
-    """`load` takes units and dt_s for a plain text record, so an operator can run any
-    column file without converting it first; the run plays that record."""
+def test_a_text_record_loads_over_zeromq_with_units_and_dt(operator_service, tmp_path):
+    """`load` takes units and dt_s for a plain text record in the records directory, so an
+    operator can run any column file without converting it first; the run plays that record."""
     t = np.arange(0.0, 4.0, 0.01)
     acc_g = 0.05 * np.sin(2 * np.pi * 1.5 * t) * np.sin(np.pi * t / t[-1]) ** 2
-    path = tmp_path / "burst.txt"
+    records = tmp_path / "records"
+    records.mkdir()
+    path = records / "burst.txt"
     np.savetxt(path, acc_g)
-    client = service(5)
+    client, _ = operator_service({"loop": {"clock": "lockstep"}, "driver": {"sim": {"seed": 5}},
+                                  "controller": {"records_dir": str(records)}})
     with pytest.raises(Exception) as exc:
         client.check("load", record=str(path))          # no units, no dt: refused, named
     assert "burst.txt" in str(exc.value)

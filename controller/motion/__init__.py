@@ -47,6 +47,13 @@ def resolve(spec: str | Path, records_dir: str | Path | None = None, *, dt_s: fl
     """
     key = str(spec).strip().lower()
     manifest = load_manifest()
+    given = [n for n, v in (("units", units), ("dt_s", dt_s), ("column", column),
+                            ("time_column", time_column)) if v is not None]
+    if given and (key in manifest or key in NACC_CASES or key == "default"
+                  or Path(spec).suffix.lower() == ".at2"):
+        # Silently ignoring them would play a record other than the one the caller described.
+        raise RecordError(f"{spec}: {', '.join(given)} apply only to text or CSV record files the "
+                          "manifest does not name; this record defines its own")
     if key in manifest:
         return read_entry(manifest[key], records_dir)
     if key in NACC_CASES:

@@ -120,10 +120,12 @@ class ControllerConfig:
                            "controller/params/tvc_paper.toml")
     tuned_path: str = _key("", "", "tuned controller parameters; empty = "
                            "controller/params/tuned.toml")
-    records_dir: str = _key("", "", "ground-motion directory for manifest names; empty = the "
-                            "motion module's default")
+    records_dir: str = _key("", "", "ground-motion directory: manifest names and the only place "
+                            "a `load` reads record files from; empty = the motion module's default")
     check_feasibility: bool = _key(True, "", "refuse a `load` whose record exceeds the "
                                    "table's stroke, velocity or force")
+    max_record_bytes: int = _key(64 * 2**20, "B", "largest record file a `load` reads (files "
+                                 "must be regular files under records_dir)", ge=1024, le=2**31)
 
 
 @dataclass(frozen=True)

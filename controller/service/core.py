@@ -10,33 +10,28 @@ thread and the recordings, and implements the operator commands behind one metho
     core.handle("load", {"record": "elcentro", "scale": 0.5, "mass_kg": 6000.0})
     core.handle("arm"); core.handle("start")
 
-Threads: ``handle`` runs on the caller's thread (the operator thread), one command at a
-time.  It prepares everything slow there (controllers built and loaded, motions read and
-checked, recording files created) and hands the loop a ready object; the loop applies it at
-a cycle boundary and answers.  A dispatcher thread drains the loop's outbox: it logs (one
-line per state change, trip or run; never per cycle), closes finished recordings and calls
-``on_event(dict)`` / ``on_telemetry(dict)``.  The callbacks therefore never run on the loop
-thread; they must not block for long.
+The commands, their arguments and the states they are allowed in are the table of
+:mod:`~controller.service.commands`.  Threads: an *immediate* command (``ping``, ``status``,
+``stop``, ``abort``) takes no lock and only posts to the loop, so it may run while another
+thread is inside a slow one; every other command runs one at a time under the core's lock
+(the server calls them from its command worker).  Slow preparation (controllers built and
+loaded, motions read and checked, recording files created) happens there, and the loop gets a
+ready object to apply at a cycle boundary.  A dispatcher thread drains the loop's outbox: it
+logs (one line per state change, trip or run; never per cycle), closes finished recordings
+and calls ``on_event(dict)`` / ``on_telemetry(dict)`` (:mod:`~controller.service.views` gives
+them their operator names and finite values).  The callbacks never run on the loop thread.
 
-Refusals raise :class:`CommandError` (``code``, ``message``) and change nothing.  Codes:
-``unknown_command``, ``bad_args``, ``illegal_transition``, ``not_loaded``,
-``refused_while_running``, ``infeasible``, ``cause_present``, ``loop_unresponsive``,
-``loop_dead``, ``recording_failed``, ``internal_error``.
+Refusals raise :class:`CommandError` (``code``, ``message``) and change nothing.
 
 When the operator console disappears mid-run, the run goes on to its end (or to a safety
 trip): a console is not a dead-man switch.  Set ``operator.heartbeat_timeout_s`` > 0 to make
-it one: no command (any command, ``ping`` included, or :meth:`ServiceCore.touch` from the
-server on any traffic) for that long while RUNNING triggers a program stop (cause
+it one: no operator traffic for that long while RUNNING triggers a program stop (cause
 ``heartbeat``), never an interlock, since losing a console is no reason to jolt the specimen.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import inspect
 import itertools
-import math
-import queue
 import threading
 import time
 from typing import Any, Callable, Mapping
@@ -44,31 +39,23 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import structlog
 
-from controller.service.config import CONTROLLER_KINDS, ConfigError, ServiceConfig, to_dict
-from controller.service.lifecycle import (MOVING, STATE_CODES, IllegalTransition, State,
-                                          check_command)
+from controller.service import views
+from controller.service.dispatch import Dispatcher
+from controller.service.commands import COMMANDS, ArgumentError
+from controller.service.config import CONTROLLER_KINDS, ServiceConfig, to_dict
+from controller.service.lifecycle import MOVING, IllegalTransition, State, check_command
 from controller.service.loop import ControlLoop, Refused, Run, Swap
-from controller.service.recorder import (Recording, RecordingError, VALVE_MODE_CODES,
-                                         git_revision, recording_path)
-from controller.service.supervisor import Cause, SafetyLimits, Supervisor, cause_names
+from controller.service.param_ranges import ParamError, apply_changes, params_dict, ranges_dict
+from controller.service.prepare import (Loaded, MotionRefused, build_driver, check_clock,
+                                        default_controller_factory, open_recording,
+                                        prepare_motion, safety_limits, startup_problems)
+from controller.service.recorder import RecordingError, git_revision
+from controller.service.supervisor import SafetyLimits, Supervisor
 
 log = structlog.get_logger("controller.service")
 
-#: Operator commands and the arguments each accepts.
-COMMAND_ARGS: dict[str, frozenset[str]] = {
-    "ping": frozenset(),
-    "status": frozenset(),
-    "arm": frozenset(),
-    "disarm": frozenset(),
-    "load": frozenset({"record", "scale", "controller", "mass_kg", "desired_acc_m_s2", "name",
-                       "units", "dt_s", "column", "time_column"}),
-    "start": frozenset(),
-    "stop": frozenset(),
-    "abort": frozenset(),
-    "reset": frozenset(),
-    "get_params": frozenset(),
-    "set_params": frozenset({"params"}),
-}
+#: Operator commands and the arguments each accepts (derived from the command table).
+COMMAND_ARGS: dict[str, frozenset[str]] = {c.name: frozenset(c.arg_names) for c in COMMANDS.values()}
 
 
 class CommandError(Exception):
@@ -86,58 +73,8 @@ class CommandError(Exception):
         return {"code": self.code, "message": self.message}
 
 
-@dataclasses.dataclass(frozen=True)
-class Loaded:
-    """What a successful ``load`` left ready to start."""
-
-    name: str
-    kind: str
-    desired_acc_m_s2: np.ndarray
-    scale: float
-    mass_kg: float
-    provenance: dict
-
-    def summary(self) -> dict[str, Any]:
-        n = int(self.desired_acc_m_s2.size)
-        return {"record": self.name, "controller": self.kind, "scale": self.scale,
-                "mass_kg": self.mass_kg, "n_samples": n,
-                "peak_acc_m_s2": float(np.max(np.abs(self.desired_acc_m_s2)))}
-
-
 ControllerFactory = Callable[..., Any]
 DriverFactory = Callable[[ServiceConfig, Any, float], Any]
-
-
-def build_driver(config: ServiceConfig, plant_params: Any, specimen_mass_kg: float) -> Any:
-    """The configured driver (not opened).  Backend options are checked against the
-    driver's constructor so an unknown key is a ConfigError naming it."""
-    from drivers import get_driver_class
-
-    backend = config.driver.backend
-    cls = get_driver_class(backend)
-    rate = config.loop.rate_hz
-    if backend == "sim":
-        sim = config.driver.sim
-        return cls(rate_hz=rate, specimen_mass_kg=specimen_mass_kg, seed=sim.seed,
-                   params=plant_params, hold_setpoint_v=sim.hold_setpoint_v)
-    options = dict(getattr(config.driver, backend))
-    params = inspect.signature(cls).parameters
-    takes_any = any(p.kind is p.VAR_KEYWORD for p in params.values())
-    if not takes_any:
-        for k in options:
-            if k not in params or k == "self":
-                raise ConfigError(f"driver.{backend}.{k}", f"unknown option for {cls.__name__} "
-                                  f"(accepted: {', '.join(n for n in params if n != 'rate_hz')})")
-    if "rate_hz" in params or takes_any:
-        options.setdefault("rate_hz", rate)
-    return cls(**options)
-
-
-def default_controller_factory(kind: str, dt_s: float, *, params: Any = None,
-                               plant_params: Any = None) -> Any:
-    from controller.api import build_controller
-
-    return build_controller(kind, dt_s, params=params, plant_params=plant_params)
 
 
 class ServiceCore:
@@ -160,6 +97,7 @@ class ServiceCore:
                  driver_factory: DriverFactory | None = None,
                  controller_factory: ControllerFactory | None = None,
                  command_timeout_s: float = 5.0):
+        from controller.params import load_controller_params
         from plant_sim.params import load_plant_params
 
         self.config = config
@@ -170,31 +108,26 @@ class ServiceCore:
         self.command_timeout_s = command_timeout_s
         self.plant_params = load_plant_params(config.plant.params_path or None)
         self.dt_s = 1.0 / config.loop.rate_hz
-        self._controller_params = self._load_controller_params()
-        self._mass_kg = config.driver.sim.specimen_mass_kg if config.driver.backend == "sim" else 0.0
-        self._loaded: Loaded | None = None
+        c = config.controller
+        self._controller_params = load_controller_params(c.fixed_path or None, c.tuned_path or None)
+        self.specimen_mass_kg = config.driver.sim.specimen_mass_kg if config.driver.backend == "sim" else 0.0
+        self.loaded: Loaded | None = None
         self._lock = threading.RLock()
-        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._dispatcher = Dispatcher(self)
         self._run_ids = itertools.count(1)
-        self._last_command_mono = time.monotonic()
-        self._heartbeat_fired_for: str | None = None
+        self.last_traffic_mono = time.monotonic()
         self._started_mono = 0.0
-        self._stop_dispatch = threading.Event()
-        self._dispatcher: threading.Thread | None = None
-        self._current_run: Run | None = None
-        self.last_run: dict[str, Any] | None = None
-        self.runs_finished = threading.Condition()
-        self._n_runs_finished = 0
+        self._startup_problems: list[str] = []
         self.git_revision = git_revision()
-        self.driver = self._driver_factory(config, self.plant_params, self._mass_kg)
-        self.limits = self._limits(self._mass_kg)
+        self.driver = self._driver_factory(config, self.plant_params, self.specimen_mass_kg)
+        self.limits = self._limits(self.specimen_mass_kg)
+        lc = config.loop
         self.loop = ControlLoop(
-            self.driver, Supervisor(self.limits), rate_hz=config.loop.rate_hz,
-            clock=config.loop.clock, emit=self._outbox.put, spin_us=config.loop.spin_us,
-            sched_fifo_priority=config.loop.sched_fifo_priority,
-            cpu_affinity=config.loop.cpu_affinity, mlockall=config.loop.mlockall,
-            max_consecutive_overruns=config.loop.max_consecutive_overruns,
-            read_timeout_s=config.loop.read_timeout_s, stats_window=config.loop.stats_window,
+            self.driver, Supervisor(self.limits), rate_hz=lc.rate_hz, clock=lc.clock,
+            emit=self._dispatcher.outbox.put, spin_us=lc.spin_us, sched_fifo_priority=lc.sched_fifo_priority,
+            cpu_affinity=lc.cpu_affinity, mlockall=lc.mlockall,
+            max_consecutive_overruns=lc.max_consecutive_overruns,
+            read_timeout_s=lc.read_timeout_s, stats_window=lc.stats_window,
             stop_ramp_s=config.safety.stop_ramp_s, stop_settle_s=config.safety.stop_settle_s,
             post_trip_s=config.recording.post_trip_s,
             interlock_action=config.safety.interlock_action,
@@ -203,12 +136,14 @@ class ServiceCore:
 
     # -- lifecycle of the service ---------------------------------------------------------------
     def start(self) -> "ServiceCore":
-        """Start the dispatcher and the loop thread (which opens the driver)."""
+        """Start the dispatcher and the loop thread (which opens the driver); what would make
+        ``arm`` or ``start`` fail later is logged now and kept for ``status``."""
         log.info("service_config", config=to_dict(self.config), origin=self.config.origin,
                  git_revision=self.git_revision, safety_limits=self.limits.as_dict())
+        self._startup_problems = startup_problems(self.config)
+        for problem in self._startup_problems:
+            log.warning("startup_problem", problem=problem)
         self._started_mono = time.monotonic()
-        self._dispatcher = threading.Thread(target=self._dispatch_main, name="core-dispatch",
-                                            daemon=True)
         self._dispatcher.start()
         self.loop.start()
         return self
@@ -222,9 +157,7 @@ class ServiceCore:
             except Exception:
                 self._emergency_valve_safe()
             self.loop.thread.join(timeout_s)
-        self._stop_dispatch.set()
-        if self._dispatcher is not None:
-            self._dispatcher.join(timeout_s)
+        self._dispatcher.stop(timeout_s)
         log.info("service_stopped")
 
     def __enter__(self) -> "ServiceCore":
@@ -239,7 +172,22 @@ class ServiceCore:
 
     def touch(self) -> None:
         """Operator traffic seen (counts as a heartbeat).  Any thread."""
-        self._last_command_mono = time.monotonic()
+        self.last_traffic_mono = time.monotonic()
+
+    @property
+    def last_run(self) -> dict[str, Any] | None:
+        """The last finished run: run_id, end_reason, n_samples, recording, trips."""
+        return self._dispatcher.last_run
+
+    def uptime_s(self) -> float:
+        return time.monotonic() - self._started_mono if self._started_mono else 0.0
+
+    def problems(self) -> list[str]:
+        """What stops the table from running now: start-up findings, the driver's open error."""
+        out = list(self._startup_problems)
+        if self.loop.driver_open_error and self.loop.driver_open_error not in out:
+            out.append(f"driver: {self.loop.driver_open_error}")
+        return out
 
     def wait_for_state(self, states: State | tuple[State, ...], timeout_s: float = 10.0) -> State:
         """Block until the state is one of ``states`` (tests, scripts); TimeoutError otherwise."""
@@ -254,43 +202,50 @@ class ServiceCore:
 
     def wait_run_finished(self, n_before: int, timeout_s: float = 60.0) -> dict[str, Any]:
         """Block until more than ``n_before`` runs have ended and their recordings closed."""
-        with self.runs_finished:
-            if not self.runs_finished.wait_for(lambda: self._n_runs_finished > n_before, timeout_s):
+        d = self._dispatcher
+        with d.runs_finished:
+            if not d.runs_finished.wait_for(lambda: d.n_runs_finished > n_before, timeout_s):
                 raise TimeoutError("run did not finish in time")
-            return dict(self.last_run or {})
+            return dict(d.last_run or {})
 
     @property
     def runs_completed(self) -> int:
-        return self._n_runs_finished
+        return self._dispatcher.n_runs_finished
 
     # -- the command entry point -------------------------------------------------------------------
     def handle(self, command: str, args: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """Execute one operator command; returns its result or raises CommandError.
 
-        Never raises anything else: an unexpected error is logged and reported as
-        ``internal_error``, and the service goes on.
+        Arguments are checked against the command table first.  Never raises anything else:
+        an unexpected error is logged and reported as ``internal_error``.
         """
         self.touch()
-        if not isinstance(command, str) or command not in COMMAND_ARGS:
+        cmd = COMMANDS.get(command) if isinstance(command, str) else None
+        if cmd is None:
             raise self._refuse(str(command)[:40], CommandError(
-                "unknown_command", f"unknown command {str(command)[:40]!r}; known: "
-                                   f"{', '.join(COMMAND_ARGS)}"))
-        if args is None:
-            args = {}
-        if not isinstance(args, Mapping):
-            raise self._refuse(command, CommandError("bad_args", "args must be a map"))
-        unknown = sorted(set(args) - COMMAND_ARGS[command])
-        if unknown:
-            raise self._refuse(command, CommandError(
-                "bad_args", f"{command}: unknown argument(s) {', '.join(map(repr, unknown))}"))
-        with self._lock:
-            try:
-                return getattr(self, f"_cmd_{command}")(dict(args))
-            except CommandError as exc:
-                raise self._refuse(command, exc) from None
-            except Exception as exc:
-                log.exception("command_failed", command=command)
-                raise CommandError("internal_error", f"{type(exc).__name__}: {exc}") from None
+                "unknown_command", f"unknown command {str(command)[:40]!r}; known: {', '.join(COMMANDS)}"))
+        try:
+            if args is not None and not isinstance(args, Mapping):
+                raise CommandError("bad_args", "args must be a map")
+            checked = cmd.check_args(args or {})
+            run = getattr(self, f"_cmd_{command}")
+            if cmd.immediate:
+                return run(checked)
+            with self._lock:
+                state = self.state
+                if cmd.target is None and state not in cmd.allowed:
+                    code = "refused_while_running" if state in MOVING else "illegal_transition"
+                    raise CommandError(code, f"{command} is possible in "
+                                             f"{', '.join(s.value for s in State if s in cmd.allowed)} "
+                                             f"(state is {state.value})")
+                return run(checked)
+        except ArgumentError as exc:
+            raise self._refuse(command, CommandError("bad_args", str(exc))) from None
+        except CommandError as exc:
+            raise self._refuse(command, exc) from None
+        except Exception as exc:
+            log.exception("command_failed", command=command)
+            raise CommandError("internal_error", f"{type(exc).__name__}: {exc}") from None
 
     def _refuse(self, command: str, exc: CommandError) -> CommandError:
         log.info("command_refused", command=command, code=exc.code, message=exc.message,
@@ -312,7 +267,7 @@ class ServiceCore:
 
     # -- commands ------------------------------------------------------------------------------
     def _cmd_ping(self, args: dict) -> dict:
-        return {"pong": True, "state": self.state.value, "uptime_s": self._uptime()}
+        return {"pong": True, "state": self.state.value, "uptime_s": self.uptime_s()}
 
     def _cmd_status(self, args: dict) -> dict:
         return self.status()
@@ -340,49 +295,44 @@ class ServiceCore:
             raise
 
     def _cmd_load(self, args: dict) -> dict:
-        state = self.state
-        if state in MOVING:
-            raise CommandError("refused_while_running", f"cannot load while {state.value}")
-        if state not in (State.IDLE, State.ARMED):
-            raise CommandError("illegal_transition", f"load is possible in IDLE or ARMED "
-                                                     f"(state is {state.value})")
         kind = args.get("controller", self.config.controller.kind)
         if kind not in CONTROLLER_KINDS:
             raise CommandError("bad_args", f"controller: unknown kind {kind!r}; choose one of "
                                            f"{', '.join(CONTROLLER_KINDS)}")
-        scale = _number(args, "scale", 1.0, gt=0.0, le=10.0)
-        mass = self._mass_kg
-        if "mass_kg" in args:
-            # With the sim driver the mass changes the simulated plant; on a rig (can, daq)
-            # the specimen is what it is, and mass_kg declares it for the feasibility check,
-            # the safety limits and the recording.
-            mass = _number(args, "mass_kg", 0.0, ge=0.0, le=1.0e5)
-        name, desired, provenance = self._motion(args, scale, mass)
+        scale = args.get("scale", 1.0)
+        # With the sim driver the mass changes the simulated plant; on a rig (can, daq) the
+        # specimen is what it is, and mass_kg declares it for the feasibility check, the
+        # safety limits and the recording.
+        mass = args.get("mass_kg", self.specimen_mass_kg)
+        try:
+            name, desired, provenance = prepare_motion(self.config, self.plant_params, args,
+                                                       scale, mass)
+        except MotionRefused as exc:
+            raise CommandError(exc.code, str(exc)) from None
         ctrl = self._new_controller(kind, desired)  # proves the pair loads before anything changes
         new_driver = None
-        if mass != self._mass_kg and self.config.driver.backend == "sim":
+        if mass != self.specimen_mass_kg and self.config.driver.backend == "sim":
             new_driver = self._driver_factory(self.config, self.plant_params, mass)
             self._check_clock(new_driver)
         limits = self._limits(mass, ctrl.command_limit_v)
         self._post("load", Swap(Supervisor(limits), new_driver))
         if new_driver is not None:
             self.driver = new_driver
-        self._mass_kg = mass
+        self.specimen_mass_kg = mass
         self.limits = limits
-        self._loaded = Loaded(name, kind, desired, scale, mass, provenance)
-        log.info("motion_loaded", **self._loaded.summary())
-        return {"state": self.state.value, **self._loaded.summary(),
+        self.loaded = Loaded(name, kind, desired, scale, mass, provenance)
+        log.info("motion_loaded", **self.loaded.summary())
+        return {"state": self.state.value, **self.loaded.summary(),
                 "duration_s": desired.size * self.dt_s}
 
     def _cmd_start(self, args: dict) -> dict:
-        if self._loaded is None and self.state is State.ARMED:
+        if self.loaded is None and self.state is State.ARMED:
             raise CommandError("not_loaded", "load a record before start")
-        check = self.state
         try:
-            check_command(check, "start")
+            check_command(self.state, "start")
         except IllegalTransition as exc:
             raise CommandError("illegal_transition", str(exc)) from None
-        ld = self._loaded
+        ld = self.loaded
         ctrl = self._new_controller(ld.kind, ld.desired_acc_m_s2)
         run_id = f"run{next(self._run_ids):04d}"
         rec = self._open_recording(ld, ctrl, run_id)
@@ -395,33 +345,25 @@ class ServiceCore:
         except CommandError:
             if rec is not None:
                 rec.close(end_reason="not_started")
-                try:
-                    rec.path.unlink()
-                except OSError:
-                    pass
+                rec.path.unlink(missing_ok=True)
             raise
-        self._current_run = run
-        self._heartbeat_fired_for = None
+        self._dispatcher.heartbeat_fired_for = None
         return {"state": self.state.value, "run_id": run_id, "recording": meta["recording"]}
 
     def _cmd_get_params(self, args: dict) -> dict:
-        p = self._controller_params
         return {"controller": self.config.controller.kind,
-                "loaded_controller": self._loaded.kind if self._loaded else None,
-                "params": _params_dict(p), "rate_hz": self.config.loop.rate_hz,
-                "safety_limits": self.limits.as_dict()}
+                "loaded_controller": self.loaded.kind if self.loaded else None,
+                "params": params_dict(self._controller_params), "ranges": ranges_dict(),
+                "rate_hz": self.config.loop.rate_hz, "safety_limits": self.limits.as_dict()}
 
     def _cmd_set_params(self, args: dict) -> dict:
-        if self.state in MOVING:
-            raise CommandError("refused_while_running",
-                               f"parameters cannot change while {self.state.value}")
-        changes = args.get("params")
-        if not isinstance(changes, Mapping) or not changes:
-            raise CommandError("bad_args", "params must be a non-empty map of "
-                                           "'section.key' -> number")
-        new = _apply_param_changes(self._controller_params, changes)
-        # Build every kind once with the new values: a value that breaks a controller
-        # (e.g. K_u outside its projection box) is refused here, not at start.
+        changes = args["params"]
+        try:
+            new = apply_changes(self._controller_params, changes)
+        except ParamError as exc:
+            raise CommandError("bad_args", str(exc)) from None
+        # Build every kind once with the new values: a combination that breaks a controller
+        # (e.g. ku_min above ku_max) is refused here, not at start.
         for kind in CONTROLLER_KINDS:
             try:
                 self._controller_factory(kind, self.dt_s, params=new, plant_params=self.plant_params)
@@ -429,69 +371,19 @@ class ServiceCore:
                 raise CommandError("bad_args", f"params rejected by {kind}: {exc}") from None
         self._controller_params = new
         log.info("params_changed", changes=dict(changes))
-        self._publish_event({"event": "params_changed", "changes": dict(changes)})
-        return {"state": self.state.value, "params": _params_dict(new)}
+        self._dispatcher.publish_event({"event": "params_changed", "changes": dict(changes)})
+        return {"state": self.state.value, "params": params_dict(new)}
 
-    # -- status ------------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
-        """A snapshot for the console: state, loaded motion, run progress, timing, safety."""
-        lp = self.loop
-        sup = lp.supervisor
-        run = lp.run
-        s = lp.last_sample
-        out: dict[str, Any] = {
-            "state": lp.state.value, "uptime_s": self._uptime(), "rate_hz": self.config.loop.rate_hz,
-            "clock": self.config.loop.clock, "loop_alive": lp.alive, "loop_crashed": lp.crashed,
-            "loaded": self._loaded.summary() if self._loaded else None,
-            "run": None, "last_run": self.last_run,
-            "timing": lp.timing.summary(), "rt_warnings": list(lp.rt_warnings),
-            "safety": {"flags": cause_names(sup.flags), "latched": cause_names(sup.latched),
-                       "hydraulics_off": lp.hydraulics_off,
-                       "trips": [t.as_dict() for t in sup.trips[-10:]],
-                       "velocity_m_s": sup.velocity_m_s, "predicted_stop_m": sup.predicted_stop_m},
-            "sample": None if s is None else {"t_s": s.t_s, "disp_m": s.disp_m,
-                                              "acc_m_s2": s.acc_m_s2, "dp_pa": s.dp_pa,
-                                              "seq": s.seq},
-            "valve_cmd_v": lp.last_u, "ref_scale": lp.ref_scale,
-            "heartbeat_timeout_s": self.config.operator.heartbeat_timeout_s,
-            "specimen_mass_kg": self._mass_kg,
-        }
-        try:
-            out["driver"] = self.driver.health()
-        except Exception as exc:
-            out["driver"] = {"error": str(exc)}
-        if lp.driver_open_error:
-            out["driver"]["open_error"] = lp.driver_open_error
-        if run is not None:
-            out["run"] = {"run_id": run.run_id, "k": run.controller.k,
-                          "n_samples": run.controller.n_samples, "rows": run.rows,
-                          "recording": str(run.recording.path) if run.recording else None,
-                          "progress": run.controller.k / max(1, run.controller.n_samples)}
-        return out
+        """A snapshot for the console (:func:`views.status_view`): the one place status is made."""
+        return views.status_view(self)
 
-    # -- preparation (operator thread) -------------------------------------------------------------
-    def _load_controller_params(self) -> Any:
-        from controller.params import load_controller_params
-
-        c = self.config.controller
-        return load_controller_params(c.fixed_path or None, c.tuned_path or None)
-
+    # -- preparation (command worker) --------------------------------------------------------------
     def _limits(self, mass_kg: float, command_limit_v: float = 10.0) -> SafetyLimits:
-        try:
-            return SafetyLimits.derive(self.config.safety, self.plant_params, mass_kg,
-                                       self.config.loop.rate_hz, command_limit_v)
-        except ValueError as exc:
-            raise ConfigError("safety", str(exc)) from None
+        return safety_limits(self.config, self.plant_params, mass_kg, command_limit_v)
 
     def _check_clock(self, driver: Any) -> None:
-        clock = self.config.loop.clock
-        if clock == "lockstep" and not getattr(driver, "lockstep", False):
-            raise ConfigError("loop.clock", f"lockstep needs a lockstep driver; "
-                                            f"{type(driver).__name__} is not")
-        if clock == "driver" and (not getattr(driver, "paces_loop", False)
-                                  or getattr(driver, "lockstep", False)):
-            raise ConfigError("loop.clock", f"clock = \"driver\" needs a driver whose read waits "
-                                            f"for the hardware; {type(driver).__name__} does not")
+        check_clock(self.config, driver)
 
     def _new_controller(self, kind: str, desired: np.ndarray) -> Any:
         try:
@@ -502,69 +394,10 @@ class ServiceCore:
             raise CommandError("bad_args", f"controller {kind}: {exc}") from None
         return ctrl
 
-    def _motion(self, args: dict, scale: float, mass_kg: float) -> tuple[str, np.ndarray, dict]:
-        if ("record" in args) == ("desired_acc_m_s2" in args):
-            raise CommandError("bad_args", "give exactly one of record (manifest name or file) "
-                                           "or desired_acc_m_s2")
-        if "desired_acc_m_s2" in args:
-            try:
-                acc = np.asarray(args["desired_acc_m_s2"], dtype=float) * scale
-            except (TypeError, ValueError):
-                raise CommandError("bad_args", "desired_acc_m_s2 must be a list of numbers") from None
-            if acc.ndim != 1 or acc.size < 2 or not np.all(np.isfinite(acc)):
-                raise CommandError("bad_args", "desired_acc_m_s2 must be a finite 1-D array "
-                                               "of >= 2 samples")
-            name = str(args.get("name", "array"))
-            return name, acc, {"source": "array", "name": name, "scale": scale,
-                               "rate_hz": self.config.loop.rate_hz}
-        record = args["record"]
-        if not isinstance(record, str) or not record:
-            raise CommandError("bad_args", "record must be a manifest name or a file path")
+    def _open_recording(self, ld: Loaded, ctrl: Any, run_id: str) -> Any:
         try:
-            import controller.motion as motion
-            resolve, prepare = motion.resolve, motion.prepare
-        except (ImportError, AttributeError):
-            raise CommandError("bad_args", "ground-motion records are not available in this "
-                                           "build (controller.motion.resolve/prepare)") from None
-        records_dir = self.config.controller.records_dir or None
-        reader = {k: args[k] for k in ("units", "dt_s", "column", "time_column") if k in args}
-        try:
-            gm = resolve(record, records_dir=records_dir, **reader)
-            prepared = prepare(gm, self.config.loop.rate_hz, scale=scale)
-        except (ValueError, OSError) as exc:  # RecordError is a ValueError
-            raise CommandError("bad_args", f"record {record!r}: {exc}") from None
-        if self.config.controller.check_feasibility:
-            check = getattr(motion, "check_feasibility", None)
-            if check is not None:
-                try:
-                    check(prepared, self.plant_params, mass_kg)
-                except ValueError as exc:
-                    raise CommandError("infeasible", str(exc)) from None
-        prov = dict(getattr(prepared, "provenance", {}) or {})
-        return prepared.name, np.array(prepared.acc_m_s2, dtype=float), prov
-
-    def _open_recording(self, ld: Loaded, ctrl: Any, run_id: str) -> Recording | None:
-        rc = self.config.recording
-        if not rc.enabled:
-            return None
-        path = recording_path(rc.dir, ld.name, ld.kind)
-        attrs = {
-            "config_json": to_dict(self.config), "config_origin": self.config.origin,
-            "git_revision": self.git_revision, "run_id": run_id,
-            "controller_kind": ld.kind, "controller_params_json": _params_dict(self._controller_params),
-            "record_name": ld.name, "record_provenance_json": ld.provenance,
-            "rate_hz": self.config.loop.rate_hz, "dt_s": self.dt_s,
-            "clock": self.config.loop.clock, "driver_backend": self.config.driver.backend,
-            "specimen_mass_kg": ld.mass_kg, "scale": ld.scale,
-            "seed": self.config.driver.sim.seed,
-            "safety_limits_json": self.limits.as_dict(),
-            "state_codes_json": {s.value: c for s, c in STATE_CODES.items()},
-            "safety_bits_json": {c.name.lower(): int(c) for c in Cause if c},
-            "valve_mode_codes_json": VALVE_MODE_CODES,
-        }
-        try:
-            return Recording(path, tuple(ctrl.SIGNALS), attrs, ld.desired_acc_m_s2,
-                             self.config.loop.rate_hz, rc.flush_interval_s)
+            return open_recording(self.config, ld, tuple(ctrl.SIGNALS), run_id, self.git_revision,
+                                  params_dict(self._controller_params), self.limits.as_dict())
         except (RecordingError, OSError) as exc:
             raise CommandError("recording_failed", str(exc)) from None
 
@@ -578,143 +411,6 @@ class ServiceCore:
         except Exception as exc:
             log.error("emergency_valve_failed", message=str(exc))
         log.warning("emergency_valve_safe", state=self.state.value)
-
-    def _uptime(self) -> float:
-        return time.monotonic() - self._started_mono if self._started_mono else 0.0
-
-    # -- dispatcher thread -------------------------------------------------------------------------
-    def _dispatch_main(self) -> None:
-        get = self._outbox.get
-        while True:
-            try:
-                item = get(timeout=0.05)
-            except queue.Empty:
-                if self._stop_dispatch.is_set():
-                    return
-                self._check_heartbeat()
-                continue
-            try:
-                kind = item[0]
-                if kind == "telemetry":
-                    self._publish_telemetry(item[1])
-                elif kind == "event":
-                    self._log_event(item[1])
-                    self._publish_event(item[1])
-                elif kind == "run_closed":
-                    self._close_run(item[1], item[2])
-            except Exception:  # a callback bug must not stop event delivery
-                log.exception("dispatch_failed")
-            self._check_heartbeat()
-
-    def _log_event(self, ev: dict) -> None:
-        name = ev.get("event", "event")
-        fields = {k: v for k, v in ev.items() if k != "event"}
-        if name in ("safety_trip", "loop_crashed", "driver_open_failed", "valve_hold_failed",
-                    "hydraulics_off_failed"):
-            log.error(name, **fields)
-        elif name == "rt_setup_warning":
-            log.warning(name, **fields)
-        else:
-            log.info(name, **fields)
-
-    def _publish_event(self, ev: dict) -> None:
-        cb = self.on_event
-        if cb is not None:
-            cb(dict(ev))
-
-    def _publish_telemetry(self, t: tuple) -> None:
-        cb = self.on_telemetry
-        if cb is None:
-            return
-        (t_s, state, d, a, p, u, a_ref, scale, flags, latched, v, k, n, overruns, cycle,
-         signals) = t
-        sig = signals or {}
-        cb({"t_s": t_s, "state": state, "k": k, "n_samples": n, "acc_des_m_s2": a_ref,
-            "acc_meas_m_s2": a, "disp_m": d, "dp_pa": p, "valve_cmd_v": u,
-            "disp_ref_m": sig.get("r_d_m", math.nan),
-            "gains": {g: sig[g] for g in ("kp_disp_1_s2", "kp_vel_1_s", "ku") if g in sig},
-            "signals": sig, "ref_scale": scale, "velocity_m_s": v,
-            "safety_flags": cause_names(flags), "safety_latched": cause_names(latched),
-            "overruns": overruns, "cycle": cycle})
-
-    def _close_run(self, run: Run, ev: dict) -> None:
-        rec = run.recording
-        if rec is not None:
-            rec.close(end_reason=ev.get("end_reason", ""), trips_json=ev.get("trips", []),
-                      run_id=run.run_id)
-            if rec.error:
-                ev = {**ev, "recording_error": rec.error}
-        self._log_event(ev)
-        self._publish_event(ev)
-        with self.runs_finished:
-            self.last_run = {k: ev.get(k) for k in ("run_id", "end_reason", "n_samples",
-                                                    "recording", "trips")}
-            self._n_runs_finished += 1
-            self.runs_finished.notify_all()
-
-    def _check_heartbeat(self) -> None:
-        timeout = self.config.operator.heartbeat_timeout_s
-        run = self.loop.run
-        if not timeout or run is None or self.loop.state is not State.RUNNING:
-            return
-        if self._heartbeat_fired_for == run.run_id:
-            return
-        silent = time.monotonic() - self._last_command_mono
-        if silent > timeout:
-            self._heartbeat_fired_for = run.run_id
-            self.loop.post("heartbeat_lost", f"no operator traffic for {silent:.1f} s")
-
-
-def _number(args: Mapping[str, Any], key: str, default: float, *, gt: float | None = None,
-            ge: float | None = None, le: float | None = None) -> float:
-    if key not in args:
-        return default
-    v = args[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise CommandError("bad_args", f"{key}: must be a finite number, got {v!r}")
-    v = float(v)
-    if (gt is not None and not v > gt) or (ge is not None and not v >= ge) or (
-            le is not None and not v <= le):
-        rng = " and ".join(f"{op} {b:g}" for op, b in ((">", gt), (">=", ge), ("<=", le))
-                           if b is not None)
-        raise CommandError("bad_args", f"{key}: must be {rng}, got {v:g}")
-    return v
-
-
-def _params_dict(p: Any) -> dict[str, Any]:
-    out = {}
-    for f in dataclasses.fields(p):
-        v = getattr(p, f.name)
-        out[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
-    return out
-
-
-def _apply_param_changes(p: Any, changes: Mapping[str, Any]) -> Any:
-    """ControllerParams with ``{"section.key": value}`` (or ``{"section": {"key": value}}``)
-    applied; CommandError naming the key otherwise."""
-    flat: dict[str, Any] = {}
-    for k, v in changes.items():
-        if isinstance(v, Mapping):
-            for kk, vv in v.items():
-                flat[f"{k}.{kk}"] = vv
-        else:
-            flat[str(k)] = v
-    by_section: dict[str, dict[str, float]] = {}
-    for key, v in flat.items():
-        section, _, name = key.partition(".")
-        sec = getattr(p, section, None) if section else None
-        if sec is None or not dataclasses.is_dataclass(sec):
-            raise CommandError("bad_args", f"{key}: unknown parameter section {section!r}")
-        names = {f.name for f in dataclasses.fields(sec)}
-        if name not in names:
-            raise CommandError("bad_args", f"{key}: unknown parameter (known in {section}: "
-                                           f"{', '.join(sorted(names))})")
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise CommandError("bad_args", f"{key}: must be a finite number, got {v!r}")
-        old = getattr(sec, name)
-        by_section.setdefault(section, {})[name] = int(v) if isinstance(old, int) else float(v)
-    return dataclasses.replace(p, **{s: dataclasses.replace(getattr(p, s), **kv)
-                                     for s, kv in by_section.items()})
 
 
 __all__ = ["ServiceCore", "CommandError", "COMMAND_ARGS", "build_driver", "Loaded"]

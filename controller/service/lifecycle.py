@@ -55,15 +55,23 @@ STATES_BY_CODE: dict[int, State] = {i: s for s, i in STATE_CODES.items()}
 MOVING = frozenset({State.RUNNING, State.STOPPING})
 
 
-#: Operator commands that change state: command -> (the one state it acts from, target).
-#: ``abort`` is not here: it goes to FAULT from any state.
-COMMAND_TRANSITIONS: dict[str, tuple[State, State]] = {
-    "arm": (State.IDLE, State.ARMED),
-    "disarm": (State.ARMED, State.IDLE),
-    "start": (State.ARMED, State.RUNNING),
-    "stop": (State.RUNNING, State.STOPPING),
-    "reset": (State.FAULT, State.IDLE),
-}
+_COMMAND_TRANSITIONS: dict[str, tuple[State, State]] = {}
+
+
+def command_transitions() -> dict[str, tuple[State, State]]:
+    """Operator commands that change state: command -> (the one state it acts from, target),
+    derived from the command table (``commands.py``, which itself needs :class:`State`, so it
+    is read on first use).  ``abort`` is not here: it goes to FAULT from any state."""
+    if not _COMMAND_TRANSITIONS:
+        from controller.service.commands import command_transitions as derive
+        _COMMAND_TRANSITIONS.update(derive())
+    return _COMMAND_TRANSITIONS
+
+
+def __getattr__(name: str):
+    if name == "COMMAND_TRANSITIONS":
+        return command_transitions()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class IllegalTransition(ValueError):
@@ -74,7 +82,7 @@ class IllegalTransition(ValueError):
         self.requested = requested
         self.command = command
         if command is not None:
-            src = COMMAND_TRANSITIONS[command][0]
+            src = command_transitions()[command][0]
             msg = f"{command} is possible only in {src.value} (state is {current.value})"
         else:
             allowed = ", ".join(sorted(s.value for s in TRANSITIONS[current])) or "none"
@@ -85,7 +93,7 @@ class IllegalTransition(ValueError):
 
 def check_command(current: State, command: str) -> State:
     """The target state of operator ``command`` from ``current``, or IllegalTransition."""
-    src, dst = COMMAND_TRANSITIONS[command]
+    src, dst = command_transitions()[command]
     if current is not src or dst not in TRANSITIONS[current]:
         raise IllegalTransition(current, dst, command)
     return dst

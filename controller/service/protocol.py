@@ -25,12 +25,13 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import math
 import re
 from collections.abc import Mapping
 from typing import Any
 
 import msgpack
+
+from controller.service.commands import COMMANDS, ArgumentError, Command
 
 PROTOCOL_VERSION = 1
 
@@ -70,9 +71,10 @@ class ErrorCode(enum.StrEnum):
     WRONG_TYPE = "wrong_type"                # a field of the wrong msgpack type
     BAD_ID = "bad_id"                        # id is not "<client_id>:<seq>"
     VERSION_MISMATCH = "version_mismatch"    # v != PROTOCOL_VERSION
-    UNKNOWN_COMMAND = "unknown_command"      # cmd not in COMMANDS
+    UNKNOWN_COMMAND = "unknown_command"      # cmd not in COMMANDS (commands.py)
     BAD_ARGS = "bad_args"                    # an argument missing, unknown, mistyped or out of range
     DUPLICATE_ID = "duplicate_id"            # an id already used for a *different* request
+    BUSY = "busy"                            # too many commands already wait for the worker
     # -- the service core's refusals (ServiceCore's CommandError codes; state unchanged) ---
     ILLEGAL_TRANSITION = "illegal_transition"        # not allowed in the current state
     NOT_LOADED = "not_loaded"                        # start without a loaded motion
@@ -98,78 +100,14 @@ class ProtocolError(ValueError):
         self.request_id = request_id
 
 
-# -- argument schemas ----------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class Arg:
-    """One command argument: its msgpack type and, for numbers, its closed range."""
-
-    name: str
-    kind: type                         # str, float, int, bool, dict or list
-    required: bool = False
-    doc: str = ""
-    min: float | None = None           # inclusive unless min_exclusive
-    max: float | None = None           # inclusive
-    min_exclusive: bool = False
-    max_len: int | None = None         # str / list / dict length
-
-    def check(self, value: Any) -> Any:
-        """The value as the core should receive it, or :class:`ProtocolError` (bad_args)."""
-        def bad(why: str) -> ProtocolError:
-            return ProtocolError(ErrorCode.BAD_ARGS, f"argument {self.name!r}: {why}")
-
-        if self.kind is float:
-            # bool is an int in Python but never a number on this wire.
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise bad(f"expected a number, got {_type_name(value)}")
-            value = float(value)
-            if not math.isfinite(value):
-                raise bad("must be finite")
-        elif self.kind is int:
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise bad(f"expected an integer, got {_type_name(value)}")
-        elif not isinstance(value, self.kind) or (self.kind is not bool and isinstance(value, bool)):
-            raise bad(f"expected {_TYPE_NAMES[self.kind]}, got {_type_name(value)}")
-        if self.min is not None and (value <= self.min if self.min_exclusive else value < self.min):
-            raise bad(f"{value} is below the allowed range ({_range_text(self)})")
-        if self.max is not None and value > self.max:
-            raise bad(f"{value} is above the allowed range ({_range_text(self)})")
-        if self.max_len is not None and len(value) > self.max_len:
-            raise bad(f"longer than {self.max_len}")
-        if self.kind is str and not value:
-            raise bad("must not be empty")
-        return value
-
-
-@dataclasses.dataclass(frozen=True)
-class Command:
-    """One operator command: wire name, arguments, whether a repeat is harmless, what it does."""
-
-    name: str
-    args: tuple[Arg, ...] = ()
-    idempotent: bool = False
-    doc: str = ""
-
-    def check_args(self, args: Mapping[str, Any]) -> dict[str, Any]:
-        """Validated, normalised arguments (ints widened to float where a number is asked)."""
-        known = {a.name: a for a in self.args}
-        unknown = sorted(set(args) - set(known))
-        if unknown:
-            raise ProtocolError(ErrorCode.BAD_ARGS,
-                                f"{self.name}: unknown argument(s) {', '.join(map(repr, unknown))}"
-                                f"; allowed: {', '.join(known) or 'none'}")
-        out: dict[str, Any] = {}
-        for a in self.args:
-            if a.name in args:
-                out[a.name] = a.check(args[a.name])
-            elif a.required:
-                raise ProtocolError(ErrorCode.BAD_ARGS, f"{self.name}: argument {a.name!r} is required")
-        return out
-
-
-def _range_text(a: Arg) -> str:
-    lo = "" if a.min is None else (f"> {a.min:g}" if a.min_exclusive else f">= {a.min:g}")
-    hi = "" if a.max is None else f"<= {a.max:g}"
-    return " and ".join(t for t in (lo, hi) if t)
+# -- commands ------------------------------------------------------------------------------
+def check_args(command: Command, args: Mapping[str, Any]) -> dict[str, Any]:
+    """A command's validated arguments (its schema is in :mod:`~controller.service.commands`),
+    or :class:`ProtocolError` (bad_args) naming the argument."""
+    try:
+        return command.check_args(args)
+    except ArgumentError as exc:
+        raise ProtocolError(ErrorCode.BAD_ARGS, _clip(str(exc), MAX_TEXT_CHARS)) from None
 
 
 _TYPE_NAMES = {str: "a string", float: "a number", int: "an integer", bool: "a boolean",
@@ -185,46 +123,6 @@ def _type_name(value: Any) -> str:
         if isinstance(value, t):
             return name
     return type(value).__name__
-
-
-# The sanity bounds here only stop nonsense at the door; the core checks feasibility (stroke,
-# velocity, force) and membership (record names, controller kinds) and answers bad_args itself.
-COMMANDS: dict[str, Command] = {c.name: c for c in (
-    Command("ping", idempotent=True, doc="liveness check; answered by the core, changes nothing"),
-    Command("status", idempotent=True,
-            doc="snapshot: state, loaded record/controller, timing statistics, last trip"),
-    Command("arm", doc="IDLE -> ARMED: enable the valve at hold, sensors live, nothing moves"),
-    Command("disarm", doc="ARMED -> IDLE: valve disabled"),
-    Command("load", doc="load a ground motion and a controller (IDLE or ARMED); exactly one of "
-                        "record or desired_acc_m_s2", args=(
-        Arg("record", str, max_len=256,
-            doc="manifest name (elcentro, kobe, nacc1, ...) or a record file path on the service host"),
-        Arg("desired_acc_m_s2", list, max_len=7000,
-            doc="the desired table acceleration itself [m/s^2], one value per loop period "
-                "(short scripted motions; the frame limit bounds the length)"),
-        Arg("name", str, max_len=64, doc="name of a desired_acc_m_s2 motion (recordings, status)"),
-        Arg("scale", float, min=0.0, min_exclusive=True, max=10.0,
-            doc="amplitude scale of the record [1]"),
-        Arg("controller", str, max_len=32, doc="controller kind (tvc-paper, tvc-tuned, mrac, mrac+tvc)"),
-        Arg("mass_kg", float, min=0.0, max=1.0e5, doc="specimen mass [kg]"),
-        Arg("units", str, max_len=16,
-            doc="units of a text record the manifest does not name: g, m/s2 or gal (cm/s2)"),
-        Arg("dt_s", float, min=0.0, min_exclusive=True, max=1.0,
-            doc="sample interval of a text record without a time column [s]"),
-        Arg("column", int, min=0, max=64, doc="acceleration column of a multi-column text record (0-based)"),
-        Arg("time_column", int, min=0, max=64, doc="time column of a text record (0-based)"),
-    )),
-    Command("start", doc="ARMED -> RUNNING: play the loaded record"),
-    Command("stop", doc="RUNNING -> STOPPING: ramp the reference down, then hold"),
-    Command("abort", doc="any state -> FAULT: valve to hold/disabled at once"),
-    Command("reset", doc="FAULT -> IDLE once the cause is cleared"),
-    Command("get_params", idempotent=True, doc="current controller and loop parameters"),
-    Command("set_params", doc="change tunable parameters (refused while running)", args=(
-        Arg("params", dict, required=True, max_len=256,
-            doc="map 'section.key' -> number (or section -> {key: number}); the core validates "
-                "names and ranges and refuses the whole change if one value is wrong"),
-    )),
-)}
 
 
 # -- requests ------------------------------------------------------------------------------
@@ -267,7 +165,7 @@ def encode_request(request_id: str, cmd: str, args: Mapping[str, Any] | None = N
     args = dict(args or {})
     if cmd not in COMMANDS:
         raise ProtocolError(ErrorCode.UNKNOWN_COMMAND, f"unknown command {cmd!r}", request_id)
-    COMMANDS[cmd].check_args(args)
+    check_args(COMMANDS[cmd], args)
     parse_request_id(request_id)
     frame = _pack({"v": PROTOCOL_VERSION, "id": request_id, "cmd": cmd, "args": args})
     if len(frame) > MAX_FRAME_BYTES:
@@ -315,7 +213,7 @@ def decode_request(frame: bytes) -> Request:
         raise ProtocolError(ErrorCode.UNKNOWN_COMMAND,
                             f"unknown command {_clip(msg['cmd'], 40)!r}; known: {', '.join(COMMANDS)}", rid)
     try:
-        args = command.check_args(msg["args"])
+        args = check_args(command, msg["args"])
     except ProtocolError as exc:
         exc.request_id = rid
         raise
@@ -415,7 +313,7 @@ TELEMETRY_FIELDS: dict[str, str] = {
     "acc_des_m_s2": "desired table acceleration (after ref_scale) [m/s^2]",
     "acc_meas_m_s2": "measured table acceleration [m/s^2]",
     "disp_m": "measured table displacement [m]",
-    "disp_ref_m": "displacement reference of the inner loop [m] (NaN when not defined)",
+    "disp_ref_m": "displacement reference of the inner loop [m] (nil when not defined)",
     "dp_pa": "actuator differential pressure [Pa]",
     "valve_cmd_v": "servo-valve command [V]",
     "velocity_m_s": "table velocity estimate of the supervisor [m/s]",
@@ -425,7 +323,7 @@ TELEMETRY_FIELDS: dict[str, str] = {
     "safety_flags": "names of the safety conditions that hold this cycle",
     "safety_latched": "names of the causes tripped since the last reset",
     "overruns": "missed loop deadlines so far",
-    "cycle": "loop cycle counter",
+    "loop_cycle": "cycles of the control loop since the service started",
 }
 
 # Event ``data`` always has ``event`` (its name: state_changed, safety_trip, run_started,

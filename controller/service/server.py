@@ -40,7 +40,9 @@ import collections
 import dataclasses
 import hashlib
 import ipaddress
+import itertools
 import os
+import queue
 import threading
 import time
 from collections import OrderedDict
@@ -50,6 +52,7 @@ import structlog
 import zmq
 
 from controller.service import protocol as P
+from controller.service.commands import COMMANDS
 from controller.service.config import ConfigError, OperatorConfig
 
 log = structlog.get_logger("controller.service.server")
@@ -73,6 +76,19 @@ class OperatorBindError(OperatorError, ConfigError):
 
     def __init__(self, key: str, message: str):
         ConfigError.__init__(self, key, message)
+
+
+#: Commands waiting for (or inside) the command worker before new ones are refused ``busy``.
+MAX_QUEUED_COMMANDS = 16
+
+
+@dataclasses.dataclass
+class _Pending:
+    """A command handed to the worker: its token, request digest and who waits for it."""
+
+    token: int
+    digest: bytes
+    envelopes: list
 
 
 class Core(Protocol):
@@ -263,6 +279,13 @@ class OperatorServer:
         self._malformed_last_code = ""
         self._malformed_log_due = 0.0
         self.stats = ServerStats()
+        # Commands that are not immediate wait here for the command worker (FIFO); the
+        # worker answers over an inproc socket the operator thread polls.
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._pending: dict[tuple, _Pending] = {}
+        self._tokens = itertools.count(1)
+        self._worker: threading.Thread | None = None
+        self._worker_endpoint = f"inproc://operator-worker-{id(self):x}"
         self.command_endpoint: str | None = None    # as bound (port resolved), after start()
         self.telemetry_endpoint: str | None = None
 
@@ -353,7 +376,7 @@ class OperatorServer:
             sock.curve_server = True
 
     def _run(self) -> None:
-        router = xpub = None
+        router = xpub = done = None
         try:
             key, endpoint = "operator.command_endpoint", self._command_endpoint_cfg
             try:
@@ -375,19 +398,31 @@ class OperatorServer:
                 self._start_error = OperatorBindError(key, f"cannot bind {endpoint}: {exc}")
                 return
             finally:
-                self._ready.set()
-            self._serve(router, xpub)
+                if self._start_error is not None:
+                    self._ready.set()
+            done = self._context.socket(zmq.PAIR)
+            done.linger = 0
+            done.bind(self._worker_endpoint)
+            self._worker = threading.Thread(target=self._work, name="operator-worker", daemon=True)
+            self._worker.start()
+            self._ready.set()
+            self._serve(router, xpub, done)
         except Exception:  # noqa: BLE001 -- the thread must never die silently
             log.exception("operator.thread_failed")
         finally:
-            for sock in (router, xpub):
+            self._ready.set()
+            self._jobs.put(None)
+            if self._worker is not None:
+                self._worker.join(2.0)
+            for sock in (router, xpub, done):
                 if sock is not None:
                     sock.close(linger=0)
 
-    def _serve(self, router: zmq.Socket, xpub: zmq.Socket) -> None:
+    def _serve(self, router: zmq.Socket, xpub: zmq.Socket, done: zmq.Socket) -> None:
         poller = zmq.Poller()
         poller.register(router, zmq.POLLIN)
         poller.register(xpub, zmq.POLLIN)
+        poller.register(done, zmq.POLLIN)
         next_heartbeat = time.monotonic()
         while not self._stop_flag.is_set():
             ready = dict(poller.poll(self._tick_ms))
@@ -400,6 +435,8 @@ class OperatorServer:
                     1, int((now - next_heartbeat) // self._heartbeat_interval_s) + 1)
             if xpub in ready and self._drain_subscriptions(xpub):
                 self._heartbeat(xpub)
+            if done in ready:
+                self._answer_done(router, done)
             if router in ready:
                 # Bounded batch so a flood of commands cannot starve telemetry.
                 for _ in range(64):
@@ -457,12 +494,65 @@ class OperatorServer:
                 self._send(router, envelope, self._protocol_error(P.ProtocolError(
                     P.ErrorCode.DUPLICATE_ID, f"id {request.id} was already used for another request")))
             return
+        key = (client, request.id)
+        pending = self._pending.get(key)
+        if pending is not None:     # a retry of a command the worker has not finished yet
+            if pending.digest == digest:
+                self.stats.dedup_hits += 1
+                pending.envelopes.append(envelope)
+            else:
+                self._send(router, envelope, self._protocol_error(P.ProtocolError(
+                    P.ErrorCode.DUPLICATE_ID, f"id {request.id} was already used for another request")))
+            return
+        if not COMMANDS[request.cmd].immediate:
+            if len(self._pending) >= MAX_QUEUED_COMMANDS:
+                self._send(router, envelope, P.encode_reply(P.make_error(
+                    request.id, self._state_name(), self._pub_seq, P.ErrorCode.BUSY,
+                    f"{len(self._pending)} commands are already waiting; retry later")))
+                return
+            token = next(self._tokens)
+            self._pending[key] = _Pending(token, digest, [envelope])
+            self._jobs.put((token, key, request))
+            return
         # Everything the core queued before this command goes out first, so pub_seq in the
         # reply separates "before the snapshot" from "after" for a late-joining console.
         self._publish_pending(xpub)
         reply = self._execute(request)
         self._cache.put(client, request.id, digest, reply)
         self._send(router, envelope, reply)
+
+    def _answer_done(self, router: zmq.Socket, done: zmq.Socket) -> None:
+        """Send the replies the worker finished to every envelope that asked for them."""
+        while True:
+            try:
+                token_b, reply = done.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            token = int(token_b)
+            key = next((k for k, p in self._pending.items() if p.token == token), None)
+            if key is None:
+                continue
+            pending = self._pending.pop(key)
+            self._cache.put(key[0], key[1], pending.digest, reply)
+            for envelope in pending.envelopes:
+                self._send(router, envelope, reply)
+
+    def _work(self) -> None:
+        """The command worker: executes queued commands one at a time, in arrival order.
+        A slow command (a record read, a controller build) waits here, never on the operator
+        thread, so ``abort``, ``stop``, ``ping`` and ``status`` are answered meanwhile."""
+        sock = self._context.socket(zmq.PAIR)
+        sock.linger = 0
+        sock.connect(self._worker_endpoint)
+        try:
+            while True:
+                job = self._jobs.get()
+                if job is None or self._stop_flag.is_set():
+                    return
+                token, _, request = job
+                sock.send_multipart([str(token).encode(), self._execute(request)])
+        finally:
+            sock.close(linger=0)
 
     def _execute(self, request: P.Request) -> bytes:
         self.stats.requests += 1

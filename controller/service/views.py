@@ -1,0 +1,121 @@
+"""What the operator sees: the ``status`` snapshot, telemetry and events, as plain data.
+
+The loop speaks in its own terms (a telemetry tuple, events with the loop's ``cycle``, trips
+with the supervisor's ``cycle``); this module turns them into the operator protocol's maps:
+
+* every number is finite or nil: NaN and infinities become ``None`` (JSON ``null``), so
+  telemetry, replies and the JSON log lines are valid JSON for any console;
+* the three counters keep three names: ``loop_cycle`` (cycles of the control loop since the
+  service started: telemetry, events), ``supervisor_cycle`` (checks of the supervisor since it
+  was built at start-up or the last ``load``: trips) and ``cycle`` (the recording's channel,
+  cycles since the start of the run).
+
+Pure apart from reading the core's attributes; off the real-time path (dispatcher and
+operator threads).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from controller.service.supervisor import cause_names
+
+_GAINS = ("kp_disp_1_s2", "kp_vel_1_s", "ku")
+
+
+def finite(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by None (maps, lists and tuples walked)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite(v) for v in obj]
+    if hasattr(obj, "dtype") and getattr(obj, "ndim", 1) == 0:      # numpy scalar
+        return finite(obj.item())
+    return obj
+
+
+def trip_view(trip: Any) -> Any:
+    if isinstance(trip, dict) and "cycle" in trip:
+        trip = dict(trip)
+        trip["supervisor_cycle"] = trip.pop("cycle")
+    return trip
+
+
+def event_view(ev: dict) -> dict:
+    """An event of the loop as the operator protocol names it."""
+    out = dict(ev)
+    if "cycle" in out:
+        # A safety_trip carries its trip's fields: there the cycle is the supervisor's.
+        name = "supervisor_cycle" if out.get("event") == "safety_trip" else "loop_cycle"
+        out[name] = out.pop("cycle")
+    if isinstance(out.get("trips"), list):
+        out["trips"] = [trip_view(t) for t in out["trips"]]
+    return finite(out)
+
+
+def telemetry_view(t: tuple) -> dict:
+    """The loop's telemetry tuple as the protocol's ``telemetry`` map."""
+    (t_s, state, d, a, p, u, a_ref, scale, flags, latched, v, k, n, overruns, loop_cycle,
+     signals) = t
+    sig = signals or {}
+    return finite({
+        "t_s": t_s, "state": state, "k": k, "n_samples": n, "acc_des_m_s2": a_ref,
+        "acc_meas_m_s2": a, "disp_m": d, "dp_pa": p, "valve_cmd_v": u,
+        "disp_ref_m": sig.get("r_d_m"),
+        "gains": {g: sig[g] for g in _GAINS if g in sig},
+        "signals": sig, "ref_scale": scale, "velocity_m_s": v,
+        "safety_flags": cause_names(flags), "safety_latched": cause_names(latched),
+        "overruns": overruns, "loop_cycle": loop_cycle})
+
+
+def status_view(core: Any) -> dict[str, Any]:
+    """The ``status`` snapshot: state, loaded motion, run progress, timing, safety, and the
+    operator block (valve mode, hydraulics, the active limits, start-up problems)."""
+    lp = core.loop
+    sup = lp.supervisor
+    run = lp.run
+    s = lp.last_sample
+    out: dict[str, Any] = {
+        "state": lp.state.value, "uptime_s": core.uptime_s(), "rate_hz": core.config.loop.rate_hz,
+        "clock": core.config.loop.clock, "loop_alive": lp.alive, "loop_crashed": lp.crashed,
+        "loaded": core.loaded.summary() if core.loaded else None,
+        "run": None, "last_run": core.last_run,
+        "timing": lp.timing.summary(), "rt_warnings": list(lp.rt_warnings),
+        "safety": {"flags": cause_names(sup.flags), "latched": cause_names(sup.latched),
+                   "hydraulics_off": lp.hydraulics_off,
+                   "trips": [trip_view(t.as_dict()) for t in sup.trips[-10:]],
+                   "velocity_m_s": sup.velocity_m_s, "predicted_stop_m": sup.predicted_stop_m},
+        "sample": None if s is None else {"t_s": s.t_s, "disp_m": s.disp_m,
+                                          "acc_m_s2": s.acc_m_s2, "dp_pa": s.dp_pa,
+                                          "seq": s.seq},
+        "valve_cmd_v": lp.last_u, "ref_scale": lp.ref_scale,
+        "heartbeat_timeout_s": core.config.operator.heartbeat_timeout_s,
+        "specimen_mass_kg": core.specimen_mass_kg,
+    }
+    try:
+        health = dict(core.driver.health())
+    except Exception as exc:  # noqa: BLE001 -- a status must answer whatever the driver does
+        health = {"error": str(exc)}
+    if lp.driver_open_error:
+        health["open_error"] = lp.driver_open_error
+    out["driver"] = health
+    mode = getattr(core.driver, "mode", None)
+    out["operator"] = {
+        "valve_mode": getattr(mode, "value", mode),
+        "hydraulics": health.get("hydraulics"),
+        "hydraulics_off_latched": lp.hydraulics_off,
+        "limits": core.limits.as_dict(),
+    }
+    out["problems"] = core.problems()
+    if run is not None:
+        out["run"] = {"run_id": run.run_id, "k": run.controller.k,
+                      "n_samples": run.controller.n_samples, "rows": run.rows,
+                      "recording": str(run.recording.path) if run.recording else None,
+                      "progress": run.controller.k / max(1, run.controller.n_samples)}
+    return finite(out)
+
+
+__all__ = ["finite", "event_view", "telemetry_view", "status_view", "trip_view"]
