@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -20,12 +21,44 @@ class ReportError(ValueError):
     """The recording cannot be reported on (unreadable, empty, not a run recording)."""
 
 
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+def check_complete_hdf5(path: Path) -> None:
+    """ReportError at once for a file that is not HDF5 or is shorter than HDF5 says.
+
+    A recording is opened SWMR (so a file left by kill -9 reads), and an SWMR reader retries a
+    truncated file's metadata for ever.  The superblock (version 2 or 3, as ``libver="latest"``
+    writes) stores the end-of-file address; every flush of the writer puts the data before
+    that address on disk first, so a file shorter than it has lost its end.
+    """
+    import struct
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(48)
+            size = os.fstat(fh.fileno()).st_size
+    except OSError as exc:
+        raise ReportError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if not head.startswith(_HDF5_SIGNATURE):
+        raise ReportError(f"{path}: not an HDF5 file")
+    if len(head) < 12 or head[8] not in (2, 3) or head[9] != 8:
+        return                      # an older superblock layout: no SWMR, h5py checks it
+    if len(head) < 44:
+        raise ReportError(f"{path}: truncated HDF5 file ({size} bytes, the header is incomplete)")
+    eof = struct.unpack_from("<Q", head, 28)[0]
+    if size < eof:
+        raise ReportError(f"{path}: truncated HDF5 file ({size} bytes of {eof}); not a complete "
+                          "recording")
+
+
 def load_run(path: Path) -> dict:
     """The recording's channels restricted to the run (the cycles whose desired motion was played)."""
     from controller.service.recorder import read_recording
 
     if not path.exists():
         raise ReportError(f"{path}: no such file")
+    check_complete_hdf5(path)
     try:
         rec = read_recording(path)
     except (OSError, KeyError) as exc:
@@ -107,6 +140,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.out.exists() and not args.out.is_dir():
+        raise ReportError(f"--out {args.out}: exists and is not a directory (the report is a "
+                          "folder of report.md, metrics.json and figures)")
     m = write_report(args.recording, args.out)
     print(f"NRMS {m['nrms_time_pct']:.3f} %, frequency error {m['freq_error']:.4g} g^2/Hz, "
           f"peak error {m['peak_error_pct']:.2f} %; wrote {args.out}/report.md")

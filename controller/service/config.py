@@ -430,17 +430,25 @@ def configure_logging(cfg: LoggingConfig | None = None, *, fmt: str | None = Non
 
     cfg = cfg or LoggingConfig()
     fmt = fmt or cfg.format
-    renderer = (structlog.processors.JSONRenderer(sort_keys=True) if fmt == "json"
+    # allow_nan=False: a log line is strict JSON; _finite_fields has made NaN and inf null.
+    renderer = (structlog.processors.JSONRenderer(sort_keys=True, allow_nan=False) if fmt == "json"
                 else structlog.dev.ConsoleRenderer(colors=False))
     # stderr: stdout stays free for a command's own output (ctl, bench, scripts).
     structlog.configure(
         logger_factory=structlog.PrintLoggerFactory(sys.stderr),
         processors=[structlog.processors.add_log_level,
                     structlog.processors.TimeStamper(fmt="iso", utc=True),
-                    structlog.processors.format_exc_info, renderer],
+                    structlog.processors.format_exc_info, _finite_fields, renderer],
         wrapper_class=structlog.make_filtering_bound_logger(
             getattr(logging, cfg.level.upper())),
         cache_logger_on_first_use=False)
+
+
+def _finite_fields(_logger: Any, _method: str, event: dict) -> dict:
+    """structlog processor: NaN and infinities become None, which JSON writes as null."""
+    from controller.service.views import finite
+
+    return finite(event)
 
 
 def _rows(cls: type, prefix: str):

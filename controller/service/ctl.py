@@ -19,6 +19,7 @@ import time
 from typing import Any, TextIO
 
 from controller.service import protocol as P
+from controller.service.commands import COMMANDS, cli_options
 
 EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_ANSWER = 0, 1, 2, 3
 
@@ -28,9 +29,20 @@ _TIMEOUT_S = 2.0
 _SLOW_TIMEOUT_S = 30.0
 _SLOW_ACTIONS = ("load", "set-params")
 
-# ctl action -> wire command.  Actions are spelt with hyphens on the command line.
-_SIMPLE = {"arm": "arm", "disarm": "disarm", "start": "start", "stop": "stop",
-           "abort": "abort", "reset": "reset", "ping": "ping"}
+# ctl action (hyphens) -> the command it sends; every command of the table is an action.
+_BY_ACTION = {c.action: c for c in COMMANDS.values()}
+# Commands whose sub-command has its own positional or display arguments.
+_CUSTOM = ("status", "get_params", "set_params")
+# Arguments ctl asks for although the wire makes them optional (load takes a scripted
+# array instead of a record from Python, never from the command line).
+_REQUIRED = {"load": ("record",)}
+
+
+def _help(cmd) -> str:
+    if cmd.target is not None:
+        src = "any state" if len(cmd.allowed) > 1 else next(iter(cmd.allowed)).value
+        return f"{src} -> {cmd.target.value}: {cmd.doc}"
+    return cmd.doc
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,31 +68,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     sub = parser.add_subparsers(dest="action", metavar="ACTION")
     sub.required = True
-    p = sub.add_parser("status", parents=[common], help="state, loaded record, timing, last trip")
+    # One sub-command per operator command, with the options its arguments declare
+    # (commands.py); get-params, set-params and status add their own display options.
+    for cmd in COMMANDS.values():
+        if cmd.name in _CUSTOM:
+            continue
+        p = sub.add_parser(cmd.action, parents=[common], help=_help(cmd))
+        for opt in cli_options(cmd):
+            p.add_argument(opt["flag"], dest=opt["name"], type=opt["type"], default=None,
+                           metavar=opt["metavar"], required=opt["name"] in _REQUIRED.get(cmd.name, ()),
+                           help=opt["help"])
+    p = sub.add_parser("status", parents=[common], help=_help(COMMANDS["status"]))
     p.add_argument("--full", action="store_true", help="also list every field the service reports")
-    for name, help_ in (("ping", "check the service answers"),
-                        ("arm", "IDLE -> ARMED (valve enabled at hold)"),
-                        ("disarm", "ARMED -> IDLE (valve disabled)"),
-                        ("start", "ARMED -> RUNNING (play the loaded record)"),
-                        ("stop", "RUNNING -> STOPPING (ramp down, then hold)"),
-                        ("abort", "any state -> FAULT (valve to hold at once)"),
-                        ("reset", "FAULT -> IDLE once the cause is cleared")):
-        sub.add_parser(name, parents=[common], help=help_)
-    p = sub.add_parser("load", parents=[common], help="load a ground motion and a controller")
-    p.add_argument("--record", required=True, help="manifest name (elcentro, kobe, nacc1, ...) or file path")
-    p.add_argument("--scale", type=float, default=None, help="amplitude scale [1]")
-    p.add_argument("--controller", default=None, help="tvc-paper, tvc-tuned, mrac or mrac+tvc")
-    p.add_argument("--mass", type=float, default=None, metavar="KG", dest="mass_kg", help="specimen mass [kg]")
-    p.add_argument("--units", default=None, help="units of a text record the manifest does not name: g, m/s2, gal")
-    p.add_argument("--dt", type=float, default=None, metavar="S", dest="dt_s",
-                   help="sample interval of a text record without a time column [s]")
-    p.add_argument("--column", type=int, default=None, help="acceleration column of a text record (0-based)")
-    p.add_argument("--time-column", type=int, default=None, help="time column of a text record (0-based)")
-    p = sub.add_parser("get-params", parents=[common], help="show controller and loop parameters")
+    p = sub.add_parser("get-params", parents=[common], help=_help(COMMANDS["get_params"]))
     p.add_argument("names", nargs="*", help="show only these: section.key or a whole section (default: all)")
     p.add_argument("--full", action="store_true", help="also show the derived safety limits")
     p = sub.add_parser("set-params", parents=[common],
-                       help="change parameters: section.key=VALUE ... (names as get-params shows them)")
+                       help=_help(COMMANDS["set_params"]) + ": section.key=VALUE ... (names and "
+                            "ranges as get-params shows them)")
     p.add_argument("assignments", nargs="+", metavar="NAME=VALUE")
     p = sub.add_parser("watch", parents=[common], help="live state and signals, updated in place")
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
@@ -153,19 +158,13 @@ def _endpoints(args: argparse.Namespace) -> tuple[str, str]:
 
 
 def _request_of(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
-    if args.action in _SIMPLE:
-        return _SIMPLE[args.action], {}
-    if args.action == "status":
-        return "status", {}
-    if args.action == "load":
-        a = {"record": args.record, "scale": args.scale, "controller": args.controller, "mass_kg": args.mass_kg,
-             "units": args.units, "dt_s": args.dt_s, "column": args.column, "time_column": args.time_column}
-        return "load", {k: v for k, v in a.items() if v is not None}
-    if args.action == "get-params":
-        return "get_params", {}
-    if args.action == "set-params":
+    cmd = _BY_ACTION.get(args.action)
+    if cmd is None:
+        raise ValueError(f"unknown action {args.action!r}")
+    if cmd.name == "set_params":
         return "set_params", {"params": parse_assignments(args.assignments)}
-    raise ValueError(f"unknown action {args.action!r}")
+    values = {name: getattr(args, name, None) for name in cmd.arg_names}
+    return cmd.name, {k: v for k, v in values.items() if v is not None}
 
 
 def parse_assignments(items: list[str]) -> dict[str, Any]:
@@ -307,8 +306,8 @@ def _trip_text(trip: Any) -> str:
         text += f" ({trip['tier']})"
     if isinstance(trip.get("t_s"), (int, float)):
         text += f" at t = {fmt_value(float(trip['t_s']))} s"
-    if trip.get("cycle") is not None:
-        text += f", cycle {trip['cycle']}"
+    if trip.get("supervisor_cycle") is not None:
+        text += f", supervisor cycle {trip['supervisor_cycle']}"
     if trip.get("message"):
         text += f": {trip['message']}"
     return text
@@ -429,9 +428,39 @@ def _num(v: Any, unit: str = "", width: int = 10) -> str:
     return f"{text:>{width}} {unit}".rstrip()
 
 
+class StateTracker:
+    """The service state as ``watch`` shows it, from every source, the newest winning.
+
+    A ``state_changed`` event is the authority at its ``loop_cycle``; a telemetry sample only
+    moves the state if it is not older than that event (the service may publish a sample taken
+    before a change after the change's event, and in lockstep no sample follows the end of a
+    run at all); heartbeats and ping replies are read live, so they always count.
+    """
+
+    def __init__(self, state: str = "?"):
+        self.state = state
+        self._cycle = -1
+
+    def on_telemetry(self, data: dict[str, Any]) -> None:
+        cycle = data.get("loop_cycle")
+        if isinstance(cycle, int) and cycle >= self._cycle and isinstance(data.get("state"), str):
+            self.state, self._cycle = data["state"], cycle
+
+    def on_event(self, data: dict[str, Any]) -> None:
+        if data.get("event") == "state_changed" and isinstance(data.get("to"), str):
+            self.state = data["to"]
+            cycle = data.get("loop_cycle")
+            if isinstance(cycle, int):
+                self._cycle = max(self._cycle, cycle)
+
+    def on_live(self, state: str) -> None:
+        self.state = state
+
+
 def format_watch(data: dict[str, Any], state: str, age_s: float | None, note: str = "") -> list[str]:
     """The live block, always the same lines: state, time and progress, desired vs measured
-    acceleration and their difference, displacement, valve command, adaptive gains, safety."""
+    acceleration and their difference, displacement, valve command, adaptive gains, safety.
+    ``state`` is the tracked state (:class:`StateTracker`), not the sample's own."""
     d = data
     k, n = d.get("k"), d.get("n_samples")
     progress = f"   sample {k}/{n}" if isinstance(k, int) and isinstance(n, int) and n > 0 else ""
@@ -445,7 +474,7 @@ def format_watch(data: dict[str, Any], state: str, age_s: float | None, note: st
         safety += f"; overruns {d['overruns']}"
     telemetry = f"{age_s:.1f} s ago" if age_s is not None else "none yet"
     return [
-        _row("state", str(d.get("state", state))),
+        _row("state", state),
         _row("time", _num(d.get("t_s"), "s") + progress),
         _row("acc desired", _num(a_des, "m/s^2")),
         _row("acc measured", _num(a_meas, "m/s^2")),
@@ -472,7 +501,7 @@ def _watch(args: argparse.Namespace, client, telemetry_endpoint: str, out: TextI
                                   curve_secret_key_path=args.curve_secret_key,
                                   curve_server_key=args.curve_server_key)
     try:
-        state = sub.snapshot.state if sub.snapshot is not None else "?"
+        tracker = StateTracker(sub.snapshot.state if sub.snapshot is not None else "?")
         data: dict[str, Any] = {}
         last_data_mono: float | None = None
         last_heartbeat_mono = time.monotonic()
@@ -491,16 +520,16 @@ def _watch(args: argparse.Namespace, client, telemetry_endpoint: str, out: TextI
                 last_heartbeat_mono = now
                 if msg.topic == P.TOPIC_TELEMETRY:
                     data, last_data_mono = msg.data, now
-                    state = str(msg.data.get("state", state))
+                    tracker.on_telemetry(msg.data)
                 elif msg.topic == P.TOPIC_HEARTBEAT:
-                    state = str(msg.data.get("state", state))
+                    tracker.on_live(str(msg.data.get("state", tracker.state)))
                 elif msg.topic.startswith(P.TOPIC_EVENT):
-                    state = str(msg.data.get("to", state)) if msg.data.get("event") == "state_changed" else state
+                    tracker.on_event(msg.data)
                     block_lines = _print_above(out, tty, block_lines, format_event(msg))
             if pinger is not None and now >= next_ping:
                 next_ping = now + args.keepalive
                 try:
-                    state = pinger.call("ping").state
+                    tracker.on_live(pinger.call("ping").state)
                     note = ""
                 except (C.OperatorTimeout, C.OperatorAuthError):
                     note = "service not answering pings"
@@ -509,7 +538,7 @@ def _watch(args: argparse.Namespace, client, telemetry_endpoint: str, out: TextI
             if now >= next_draw:
                 next_draw = now + period_s
                 age = None if last_data_mono is None else now - last_data_mono
-                block_lines = _draw(out, tty, block_lines, format_watch(data, state, age, note))
+                block_lines = _draw(out, tty, block_lines, format_watch(data, tracker.state, age, note))
     except KeyboardInterrupt:
         pass
     finally:

@@ -5,7 +5,9 @@ Wires config -> driver -> :class:`~controller.service.core.ServiceCore` ->
 stops cleanly: the valve is put safe, a run in progress is ended and its recording closed.
 
 Logs are structlog JSON lines on stderr (``[logging] format``; ``--log-format console`` for
-a terminal).  Once both sockets are bound, one ``service_ready`` line names the endpoints.
+a terminal).  What would stop a run (a DAQ backend without nidaqmx, a recording directory
+that cannot be written) is logged at once as ``startup_problem``.  Once both sockets are
+bound, one ``service_ready`` line names the endpoints and repeats the problems.
 """
 
 from __future__ import annotations
@@ -52,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         # Every traffic on the operator sockets counts as a heartbeat, not only commands.
         log.info("service_ready", command_endpoint=server.command_endpoint,
                  telemetry_endpoint=server.telemetry_endpoint, state=core.state.value,
-                 pid=_pid())
+                 pid=_pid(), problems=core.problems())
         while not stop.wait(0.5):
             if not core.loop.alive:
                 log.error("loop_thread_died", message=core.loop.crashed)
