@@ -40,16 +40,21 @@ def slow_load_service(tmp_path):
 
     entered, release = threading.Event(), threading.Event()
 
+    builds = []
+
     def factory(kind, dt_s, **kw):
-        if threading.current_thread().name == "operator-worker" and not release.is_set():
-            entered.set()
-            release.wait(30.0)
+        if threading.current_thread().name == "operator-worker":
+            builds.append(kind)
+            if not release.is_set():
+                entered.set()
+                release.wait(30.0)
         return default_controller_factory(kind, dt_s, **kw)
 
     cfg = parse_config({"loop": {"clock": "lockstep"}, "recording": {"dir": str(tmp_path / "runs")},
                         "operator": {"command_endpoint": ANY_PORT, "telemetry_endpoint": ANY_PORT}})
     with structlog.testing.capture_logs():
         core = ServiceCore(cfg, controller_factory=factory)
+        core.worker_builds = builds
         server = OperatorServer(core, dataclasses.replace(cfg.operator))
         core.on_event, core.on_telemetry = server.on_event, server.on_telemetry
         core.start()
@@ -81,6 +86,62 @@ def test_abort_ping_and_status_are_answered_while_a_load_is_busy(slow_load_servi
     loader.close()
     assert "load" in result          # the slow command still got its answer
     assert core.state is State.FAULT
+
+
+def _dealer(server):
+    import zmq
+
+    ctx = zmq.Context.instance()
+    sock = ctx.socket(zmq.DEALER)
+    sock.linger = 0
+    sock.connect(server.command_endpoint)
+    return sock
+
+
+def _send(sock, rid: str, cmd: str, args: dict | None = None) -> None:
+    from controller.service import protocol as P
+    sock.send_multipart([b"", P.encode_request(rid, cmd, args or {})])
+
+
+def _recv(sock, timeout_ms: int = 10_000):
+    from controller.service import protocol as P
+    assert sock.poll(timeout_ms), "no reply"
+    return P.decode_reply(sock.recv_multipart()[-1])
+
+
+def test_a_retry_of_a_command_in_the_worker_runs_once_and_both_get_the_reply(slow_load_service):
+    server, core, entered, release = slow_load_service
+    a, b = _dealer(server), _dealer(server)
+    args = {"desired_acc_m_s2": [0.0, 0.1, 0.0], "name": "pulse"}
+    _send(a, "console:1", "load", args)
+    assert entered.wait(10.0)
+    _send(b, "console:1", "load", args)          # the Lazy Pirate retry, from a new socket
+    release.set()
+    ra, rb = _recv(a), _recv(b)
+    assert ra.ok and rb == ra
+    assert core.loaded is not None and core.loaded.name == "pulse"
+    assert len(core.worker_builds) == 1          # executed once
+    a.close(0)
+    b.close(0)
+
+
+def test_a_full_worker_queue_answers_busy_and_executes_nothing(slow_load_service):
+    from controller.service.server import MAX_QUEUED_COMMANDS
+
+    server, core, entered, release = slow_load_service
+    sock = _dealer(server)
+    _send(sock, "console:1", "load", {"desired_acc_m_s2": [0.0, 0.1, 0.0], "name": "pulse"})
+    assert entered.wait(10.0)
+    for i in range(2, MAX_QUEUED_COMMANDS + 1):
+        _send(sock, f"console:{i}", "get_params")
+    _send(sock, "console:999", "set_params", {"params": {"mrac_gains.ku0": 0.9}})
+    busy = _recv(sock)
+    assert not busy.ok and busy.error_code == "busy" and busy.id == "console:999"
+    release.set()
+    replies = [_recv(sock) for _ in range(MAX_QUEUED_COMMANDS)]
+    assert all(r.ok for r in replies)
+    assert core.handle("get_params")["params"]["mrac_gains"]["ku0"] != 0.9
+    sock.close(0)
 
 
 def test_every_immediate_command_is_named_in_the_table():

@@ -106,7 +106,7 @@ class FakeCore:
             self._need(State.RUNNING, cmd=command)
             self._go(State.STOPPING)
         elif command == "abort":
-            self.last_trip = {"cause": "operator_abort", "tier": "INTERLOCK", "t_s": 1.5, "cycle": 1500,
+            self.last_trip = {"cause": "operator_abort", "tier": "INTERLOCK", "t_s": 1.5, "supervisor_cycle": 1500,
                               "message": "operator abort"}
             self._go(State.FAULT)
         elif command == "reset":
@@ -688,7 +688,7 @@ def test_ctl_status_is_readable(server, core, capsys):
     core.state = State.ARMED
     core.loaded = {"record": "elcentro", "controller": "mrac+tvc", "scale": 0.5, "mass_kg": 7500.0,
                    "n_samples": 40000, "peak_acc_m_s2": 3.4123}
-    core.last_trip = {"cause": "tracking", "tier": "PROGRAM_STOP", "t_s": 12.25, "cycle": 12250,
+    core.last_trip = {"cause": "tracking", "tier": "PROGRAM_STOP", "t_s": 12.25, "supervisor_cycle": 12250,
                       "message": "RMS tracking error 5.1 m/s^2"}
     code, out, err = ctl(capsys, "status", "--endpoint", server.command_endpoint)
     assert code == 0 and err == ""
@@ -698,7 +698,7 @@ def test_ctl_status_is_readable(server, core, capsys):
         "timing       period p50 1000 / p99 1013 / max 1100 us",
         "             overruns 0, cycles 5000",
         "safety       flags none; latched tracking",
-        "last trip    tracking (PROGRAM_STOP) at t = 12.25 s, cycle 12250: RMS tracking error 5.1 m/s^2",
+        "last trip    tracking (PROGRAM_STOP) at t = 12.25 s, supervisor cycle 12250: RMS tracking error 5.1 m/s^2",
     ]
     core.loaded = core.last_trip = None
     code, out, _ = ctl(capsys, "status", "--endpoint", server.command_endpoint, "--full")

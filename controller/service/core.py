@@ -10,16 +10,14 @@ thread and the recordings, and implements the operator commands behind one metho
     core.handle("load", {"record": "elcentro", "scale": 0.5, "mass_kg": 6000.0})
     core.handle("arm"); core.handle("start")
 
-The commands, their arguments and the states they are allowed in are the table of
-:mod:`~controller.service.commands`.  Threads: an *immediate* command (``ping``, ``status``,
-``stop``, ``abort``) takes no lock and only posts to the loop, so it may run while another
-thread is inside a slow one; every other command runs one at a time under the core's lock
-(the server calls them from its command worker).  Slow preparation (controllers built and
-loaded, motions read and checked, recording files created) happens there, and the loop gets a
-ready object to apply at a cycle boundary.  A dispatcher thread drains the loop's outbox: it
-logs (one line per state change, trip or run; never per cycle), closes finished recordings
-and calls ``on_event(dict)`` / ``on_telemetry(dict)`` (:mod:`~controller.service.views` gives
-them their operator names and finite values).  The callbacks never run on the loop thread.
+The commands are the table of :mod:`~controller.service.commands`.  Threads: an *immediate*
+command (``ping``, ``status``, ``stop``, ``abort``) takes no lock and only posts to the loop,
+so it runs even while another thread is inside a slow one; every other command runs one at a
+time under the core's lock (the server's command worker), and prepares there what is slow
+(:mod:`~controller.service.prepare`: records, controllers, recordings) so the loop gets a
+ready object to apply at a cycle boundary.  The :mod:`~controller.service.dispatch` thread
+delivers what the loop emits to ``on_event(dict)`` / ``on_telemetry(dict)``, never on the
+loop thread.
 
 Refusals raise :class:`CommandError` (``code``, ``message``) and change nothing.
 
@@ -50,7 +48,7 @@ from controller.service.prepare import (Loaded, MotionRefused, build_driver, che
                                         default_controller_factory, open_recording,
                                         prepare_motion, safety_limits, startup_problems)
 from controller.service.recorder import RecordingError, git_revision
-from controller.service.supervisor import SafetyLimits, Supervisor
+from controller.service.supervisor import Supervisor
 
 log = structlog.get_logger("controller.service")
 
@@ -120,7 +118,7 @@ class ServiceCore:
         self._startup_problems: list[str] = []
         self.git_revision = git_revision()
         self.driver = self._driver_factory(config, self.plant_params, self.specimen_mass_kg)
-        self.limits = self._limits(self.specimen_mass_kg)
+        self.limits = safety_limits(config, self.plant_params, self.specimen_mass_kg)
         lc = config.loop
         self.loop = ControlLoop(
             self.driver, Supervisor(self.limits), rate_hz=lc.rate_hz, clock=lc.clock,
@@ -132,7 +130,7 @@ class ServiceCore:
             post_trip_s=config.recording.post_trip_s,
             interlock_action=config.safety.interlock_action,
             telemetry_rate_hz=config.operator.telemetry_rate_hz)
-        self._check_clock(self.driver)
+        check_clock(config, self.driver)
 
     # -- lifecycle of the service ---------------------------------------------------------------
     def start(self) -> "ServiceCore":
@@ -313,8 +311,8 @@ class ServiceCore:
         new_driver = None
         if mass != self.specimen_mass_kg and self.config.driver.backend == "sim":
             new_driver = self._driver_factory(self.config, self.plant_params, mass)
-            self._check_clock(new_driver)
-        limits = self._limits(mass, ctrl.command_limit_v)
+            check_clock(self.config, new_driver)
+        limits = safety_limits(self.config, self.plant_params, mass, ctrl.command_limit_v)
         self._post("load", Swap(Supervisor(limits), new_driver))
         if new_driver is not None:
             self.driver = new_driver
@@ -379,12 +377,6 @@ class ServiceCore:
         return views.status_view(self)
 
     # -- preparation (command worker) --------------------------------------------------------------
-    def _limits(self, mass_kg: float, command_limit_v: float = 10.0) -> SafetyLimits:
-        return safety_limits(self.config, self.plant_params, mass_kg, command_limit_v)
-
-    def _check_clock(self, driver: Any) -> None:
-        check_clock(self.config, driver)
-
     def _new_controller(self, kind: str, desired: np.ndarray) -> Any:
         try:
             ctrl = self._controller_factory(kind, self.dt_s, params=self._controller_params,

@@ -3,8 +3,12 @@
 Threads and sockets::
 
     operator thread (this module)      owns the ROUTER (commands) and the XPUB (telemetry,
-                                       events, heartbeats); calls core.handle(); nothing else
-                                       touches either socket
+                                       events, heartbeats); calls core.handle() for the
+                                       immediate commands (ping, status, stop, abort);
+                                       nothing else touches either socket
+    command worker                     calls core.handle() for every other command, one at a
+                                       time in arrival order, and hands each reply back over
+                                       an inproc PAIR socket the operator thread polls
     ZAP thread (zmq.auth)              checks CURVE client keys against the allow-list, only
                                        when CURVE is enabled
     any other thread                   calls on_event()/on_telemetry() (ServiceCore does so
@@ -232,7 +236,8 @@ class OperatorServer:
     closes both sockets (linger 0), joins the thread and, if the server made its own context,
     terminates it; it is also the context manager's exit.
 
-    ``core.handle()`` is only ever called from the operator thread, one command at a time.
+    ``core.handle()`` runs on the operator thread for the commands the table marks immediate,
+    and on the command worker for the others, so a slow ``load`` never delays an ``abort``.
     """
 
     def __init__(self, core: Core, config: Any = None, *, context: zmq.Context | None = None,
