@@ -325,7 +325,8 @@ mode = "{mode}"
 """
 
 
-def service_toml(url: str, args: argparse.Namespace, recordings: Path) -> str:
+def service_toml(url: str, args: argparse.Namespace, recordings: Path,
+                 records_dir: Path | None = None) -> str:
     # Lockstep: each driver read sends one SYNC and the simulator advances one period.
     # Real time: the simulator keeps its own clock and the loop runs on the OS timer.
     clock = "timer" if args.realtime else "lockstep"
@@ -346,6 +347,7 @@ lockstep = {"false" if args.realtime else "true"}
 
 [controller]
 kind = "{args.controller}"
+{"" if records_dir is None else f"records_dir = {_toml_str(records_dir)}"}
 
 [recording]
 dir = {_toml_str(recordings)}
@@ -686,7 +688,12 @@ def _operate(args: argparse.Namespace, console: Console, run_dir: Path, record_a
     # 3. The controller service, the CAN master.
     t0 = time.monotonic()
     svc_cfg = run_dir / "service.toml"
-    svc_cfg.write_text(service_toml(url, args, run_dir / "recordings"))
+    # The service reads record files only from its records directory: a file record's own.
+    record_file = Path(record_arg) if Path(record_arg).is_absolute() else None
+    if record_file is not None:
+        record_arg = record_file.name
+    svc_cfg.write_text(service_toml(url, args, run_dir / "recordings",
+                                    record_file.parent if record_file is not None else None))
     service = Child("service", argv + ["serve", "--config", str(svc_cfg)],
                     run_dir / "service.log", run_dir)
     children.append(service)

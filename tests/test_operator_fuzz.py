@@ -26,6 +26,7 @@ from controller.service.commands import COMMANDS, ArgumentError
 from controller.service.lifecycle import State
 from controller.service.param_ranges import ParamError, check_value, flatten_changes
 from controller.service.recorder import read_recording
+from test_service_core import logs, make_core  # noqa: F401 -- fixtures
 
 BATCH = 50
 EXAMPLES = 200                       # 200 x 50 = 10 000 messages
@@ -156,6 +157,56 @@ def test_ten_thousand_fuzzed_messages_change_nothing(playing):
     running = rec["state"] == rec["attrs"]["state_codes"]["RUNNING"]
     assert running.sum() == 60_000          # every sample of the motion was played and recorded
     np.testing.assert_array_equal(rec["cycle"], np.arange(rec["t_s"].size))
+
+
+record_specs = st.one_of(
+    st.sampled_from(["nacc1", "NACC2 ", "default", "kobe", "burst.txt", "./burst.txt", "sub/../burst.txt",
+                     "/dev/zero", "/dev/stdin", "/proc/self/environ", "/etc/shadow", "..", ".", "/",
+                     "pipe.txt", "link.txt", "big.txt", "bad.txt", "nul\x00.txt", "~/x", "%s%n",
+                     "x" * 255, "a/" * 100]),
+    st.text(min_size=1, max_size=40))
+
+
+@pytest.fixture
+def idle_core(make_core, tmp_path):  # noqa: F811
+    import os
+
+    d = tmp_path / "records"
+    d.mkdir()
+    t = np.arange(0.0, 3.0, 0.01)
+    np.savetxt(d / "burst.txt", 0.05 * np.sin(2 * np.pi * 1.5 * t) * np.sin(np.pi * t / 3.0) ** 2)
+    (d / "bad.txt").write_text("0.01\nsecret\n")
+    (d / "big.txt").write_text("0.0\n" * 50_000)
+    os.mkfifo(d / "pipe.txt")
+    os.symlink("/etc/passwd", d / "link.txt")
+    return make_core(controller={"records_dir": str(d), "max_record_bytes": 100_000})
+
+
+def test_fuzzed_load_arguments_are_answered_and_never_crash(idle_core):
+    """``load`` with arguments the schema accepts (so the core itself must judge them): every
+    call ends in a result or a named refusal, never an internal error, and the state stays."""
+    from controller.service.core import CommandError
+
+    seen = {"n": 0}
+
+    @settings(max_examples=400, derandomize=True, deadline=None, database=None,
+              suppress_health_check=list(HealthCheck))
+    @given(record_specs, st.fixed_dictionaries({}, optional={
+        "units": st.sampled_from(["g", "m/s2", "gal", "furlongs", "G"]),
+        "dt_s": st.sampled_from([1e-9, 0.005, 0.01, 1.0]),
+        "column": st.integers(0, 64), "time_column": st.integers(0, 64),
+        "scale": st.sampled_from([1e-6, 0.5, 10.0]), "controller": st.sampled_from(["mrac", "pid"])}))
+    def fuzz(record, extra):
+        seen["n"] += 1
+        try:
+            idle_core.handle("load", {"record": record, **extra})
+        except CommandError as exc:
+            assert exc.code in ("bad_args", "infeasible"), exc
+            assert "secret" not in exc.message and "root:" not in exc.message, exc
+        assert idle_core.state is State.IDLE
+
+    fuzz()
+    assert seen["n"] == 400
 
 
 def _read_only(body: list[bytes]) -> bool:

@@ -144,6 +144,19 @@ def test_a_full_worker_queue_answers_busy_and_executes_nothing(slow_load_service
     sock.close(0)
 
 
+def test_every_reply_has_the_fields_the_table_declares(make_core):  # noqa: F811
+    core = make_core()
+    script = [("ping", {}), ("status", {}), ("get_params", {}),
+              ("set_params", {"params": {"mrac_gains.ku0": 0.9}}),
+              ("load", {"desired_acc_m_s2": motion(0.3), "name": "burst"}), ("arm", {}),
+              ("disarm", {}), ("arm", {}), ("start", {}), ("abort", {})]
+    for cmd, args in script:
+        result = core.handle(cmd, args)
+        assert set(result) == set(C.COMMANDS[cmd].reply), (cmd, sorted(result))
+    core.wait_run_finished(0, timeout_s=60)
+    assert set(core.handle("reset", {})) == set(C.COMMANDS["reset"].reply)
+
+
 def test_every_immediate_command_is_named_in_the_table():
     assert {c.name for c in C.COMMANDS.values() if c.immediate} == {"ping", "status", "stop", "abort"}
 

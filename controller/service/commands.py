@@ -169,7 +169,7 @@ COMMANDS: dict[str, Command] = {c.name: c for c in (
     Command("stop", "program stop: ramp the reference down, then hold",
             allowed=frozenset({State.RUNNING}), target=State.STOPPING, immediate=True),
     Command("abort", "interlock: valve to hold or disabled at once, whatever the state",
-            target=State.FAULT, reply=("posted_cycle", "applied_cycle", "valve_mode"),
+            target=State.FAULT, reply=("state", "posted_cycle", "applied_cycle", "valve_mode"),
             immediate=True),
     Command("reset", "leave FAULT once the cause is gone", allowed=frozenset({State.FAULT}),
             target=State.IDLE),

@@ -110,7 +110,10 @@ def checked_record_file(spec: str, root: Path | None, max_bytes: int) -> Path:
                                         f"under the records directory ({root or 'none configured'})")
     if root is None:
         raise outside
-    real = Path(os.path.realpath(root / spec))
+    try:
+        real = Path(os.path.realpath(root / spec))
+    except (ValueError, OSError):   # a NUL byte, a symlink loop
+        raise outside from None
     if real != root and root not in real.parents:
         raise outside               # same words whether or not the path exists
     try:
@@ -157,6 +160,10 @@ def prepare_motion(config: ServiceConfig, plant_params: Any, args: Mapping[str, 
     root = records_root(config)
     limit = config.controller.max_record_bytes
     if key in manifest:
+        if root is None:
+            raise MotionRefused("bad_args", f"record {record!r}: the records directory does not "
+                                            "exist ([controller] records_dir, or "
+                                            "$SHAKETABLE_RECORDS_DIR)")
         checked_record_file(manifest[key].file, root, limit)
         spec: Any = record
     elif key in motion.SYNTHETIC_MOTIONS or key == "default":
