@@ -80,6 +80,8 @@ def test_abort_ping_and_status_are_answered_while_a_load_is_busy(slow_load_servi
         assert c.call("status").result["state"] == "IDLE"
         reply = c.call("abort")
         assert reply.ok and reply.state == "FAULT", reply
+        # Taken at the next cycle boundary after it was posted.
+        assert reply.result["applied_cycle"] - reply.result["posted_cycle"] <= 1
     assert t.is_alive(), "the load finished early; the test proved nothing"
     release.set()
     t.join(30.0)
@@ -155,6 +157,15 @@ def test_every_reply_has_the_fields_the_table_declares(make_core):  # noqa: F811
         assert set(result) == set(C.COMMANDS[cmd].reply), (cmd, sorted(result))
     core.wait_run_finished(0, timeout_s=60)
     assert set(core.handle("reset", {})) == set(C.COMMANDS["reset"].reply)
+
+
+def test_the_json_schema_carries_the_tables_ranges():
+    schema = C.json_schema()
+    scale = schema["$defs"]["LoadArgs"]["properties"]["scale"]
+    assert (scale["exclusiveMinimum"], scale["maximum"]) == (0.0, 10.0)
+    assert schema["$defs"]["LoadArgs"]["additionalProperties"] is False
+    assert schema["commands"]["abort"]["allowed"] == sorted(s.value for s in State)
+    json.dumps(schema)
 
 
 def test_every_immediate_command_is_named_in_the_table():
@@ -349,3 +360,15 @@ def test_watch_shows_the_state_of_the_last_event_not_of_a_stale_sample():
     assert format_watch(stale, tr.state, 0.1)[0].split() == ["state", "ARMED"]
     tr.on_telemetry({"state": "RUNNING", "loop_cycle": 9000})   # a new run: telemetry counts again
     assert tr.state == "RUNNING"
+
+
+def test_ctl_status_shows_the_valve_and_the_problems():
+    from controller.service import protocol as P
+    from controller.service.ctl import format_status
+
+    reply = P.Reply("c:1", True, "IDLE", 0, result={
+        "state": "IDLE", "operator": {"valve_mode": "disabled", "hydraulics": "on"},
+        "problems": ["recording: recording directory /x is not writable; start will be refused"]})
+    lines = format_status(reply).splitlines()
+    assert "valve        disabled; hydraulics on" in lines
+    assert any(line.startswith("PROBLEM") and "/x is not writable" in line for line in lines)

@@ -355,6 +355,11 @@ def format_status(reply: P.Reply, full: bool = False) -> str:
         if safety.get("hydraulics_off"):
             text += "; HYDRAULICS OFF"
         lines.append(_row("safety", text))
+    op = r.get("operator") if isinstance(r.get("operator"), dict) else {}
+    if op:
+        lines.append(_row("valve", f"{op.get('valve_mode', '?')}; hydraulics {op.get('hydraulics') or '?'}"))
+    for problem in r.get("problems") or ():
+        lines.append(_row("PROBLEM", str(problem)))
     trips = safety.get("trips") if isinstance(safety.get("trips"), list) else None
     last_trip = trips[-1] if trips else r.get("last_trip")
     lines.append(_row("last trip", _trip_text(last_trip)))

@@ -94,7 +94,8 @@ class Dispatcher:
     def _close_run(self, run: Any, ev: dict) -> None:
         rec = run.recording
         if rec is not None:
-            rec.close(end_reason=ev.get("end_reason", ""), trips_json=ev.get("trips", []),
+            rec.close(end_reason=ev.get("end_reason", ""),
+                      trips_json=views.finite(ev.get("trips", [])),
                       run_id=run.run_id)
             if rec.error:
                 ev = {**ev, "recording_error": rec.error}
