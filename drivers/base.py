@@ -98,10 +98,13 @@ class Driver(abc.ABC):
     paces_loop: bool = False
     lockstep: bool = False
 
-    def __init__(self, rate_hz: float = 1000.0, command_limit_v: float = 10.0):
+    def __init__(self, rate_hz: float = 1000.0, command_limit_v: float | None = None):
         if not rate_hz > 0:
             raise DriverOpenError(f"rate must be > 0 Hz, got {rate_hz}")
         self.rate_hz = float(rate_hz)
+        if command_limit_v is None:  # the shipped rig's (drivers/rig.toml valve.command_limit_v)
+            from drivers.rig import default_rig
+            command_limit_v = default_rig().valve.command_limit_v
         self.command_limit_v = float(command_limit_v)
         self.is_open = False
         self.mode = ValveMode.DISABLED
@@ -203,6 +206,14 @@ class Driver(abc.ABC):
 
     def _health(self) -> dict:
         return {}
+
+    def _checked_hold_setpoint(self, hold_setpoint_v: float) -> float:
+        """A hold setpoint inside the command limit (the rig's), else DriverOpenError."""
+        v = float(hold_setpoint_v)
+        if not (math.isfinite(v) and abs(v) <= self.command_limit_v):
+            raise DriverOpenError(f"hold_setpoint_v = {hold_setpoint_v} V is outside the command limit "
+                                  f"+/-{self.command_limit_v:g} V")
+        return v
 
     def _require_open(self) -> None:
         if not self.is_open:

@@ -312,14 +312,14 @@ def test_json_log_lines_write_nan_as_null(capsys):
 
 
 # -- status for an operator console, and start-up problems -----------------------------------------
-def test_status_has_the_operator_block(make_core):  # noqa: F811
+def test_status_has_the_console_block(make_core):  # noqa: F811
     core = make_core()
-    op = core.status()["operator"]
-    assert op["valve_mode"] == "disabled" and op["hydraulics"] == "on"
-    assert op["hydraulics_off_latched"] is False
-    assert op["limits"]["stroke_m"] == pytest.approx(core.limits.stroke_m)
+    st = core.status()
+    assert st["valve_mode"] == "disabled" and st["hydraulics"] == {"on": "on", "off_output": False}
+    assert st["limits"]["stroke_m"] == pytest.approx(core.limits.stroke_m)
+    assert st["problems"] == []
     core.handle("arm")
-    assert core.status()["operator"]["valve_mode"] == "hold"
+    assert core.status()["valve_mode"] == "hold"
 
 
 def test_an_unwritable_recording_directory_is_reported_at_start(make_core, tmp_path, logs):  # noqa: F811
@@ -367,8 +367,8 @@ def test_ctl_status_shows_the_valve_and_the_problems():
     from controller.service.ctl import format_status
 
     reply = P.Reply("c:1", True, "IDLE", 0, result={
-        "state": "IDLE", "operator": {"valve_mode": "disabled", "hydraulics": "on"},
+        "state": "IDLE", "valve_mode": "disabled", "hydraulics": {"on": "on", "off_output": False},
         "problems": ["recording: recording directory /x is not writable; start will be refused"]})
     lines = format_status(reply).splitlines()
-    assert "valve        disabled; hydraulics on" in lines
+    assert "valve        disabled" in lines and "hydraulics   on" in lines
     assert any(line.startswith("PROBLEM") and "/x is not writable" in line for line in lines)

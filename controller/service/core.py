@@ -45,8 +45,9 @@ from controller.service.lifecycle import MOVING, IllegalTransition, State, check
 from controller.service.loop import ControlLoop, Refused, Run, Swap
 from controller.service.param_ranges import ParamError, apply_changes, params_dict, ranges_dict
 from controller.service.prepare import (Loaded, MotionRefused, build_driver, check_clock,
-                                        default_controller_factory, open_recording,
-                                        prepare_motion, safety_limits, startup_problems)
+                                        default_controller_factory, load_service_rig,
+                                        open_recording, prepare_motion, safety_limits,
+                                        startup_problems)
 from controller.service.recorder import RecordingError, git_revision
 from controller.service.supervisor import Supervisor
 
@@ -83,7 +84,7 @@ class ServiceCore:
         on_event, on_telemetry: callbacks (also settable as attributes before start()).
         driver_factory: ``f(config, plant_params, specimen_mass_kg) -> Driver``; default
             :func:`build_driver`.  Tests inject fault-injecting drivers here.
-        controller_factory: ``f(kind, dt_s, params=..., plant_params=...) -> Controller``;
+        controller_factory: ``f(kind, dt_s, params=..., rig=...) -> Controller``;
             default ``controller.api.build_controller``.
         command_timeout_s: longest wait for the loop to apply a command.
 
@@ -105,6 +106,7 @@ class ServiceCore:
         self._controller_factory = controller_factory or default_controller_factory
         self.command_timeout_s = command_timeout_s
         self.plant_params = load_plant_params(config.plant.params_path or None)
+        self.rig = load_service_rig(config)  # the limits, feasibility and design read this
         self.dt_s = 1.0 / config.loop.rate_hz
         c = config.controller
         self._controller_params = load_controller_params(c.fixed_path or None, c.tuned_path or None)
@@ -118,7 +120,7 @@ class ServiceCore:
         self._startup_problems: list[str] = []
         self.git_revision = git_revision()
         self.driver = self._driver_factory(config, self.plant_params, self.specimen_mass_kg)
-        self.limits = safety_limits(config, self.plant_params, self.specimen_mass_kg)
+        self.limits = safety_limits(config, self.rig, self.specimen_mass_kg)
         lc = config.loop
         self.loop = ControlLoop(
             self.driver, Supervisor(self.limits), rate_hz=lc.rate_hz, clock=lc.clock,
@@ -303,8 +305,7 @@ class ServiceCore:
         # safety limits and the recording.
         mass = args.get("mass_kg", self.specimen_mass_kg)
         try:
-            name, desired, provenance = prepare_motion(self.config, self.plant_params, args,
-                                                       scale, mass)
+            name, desired, provenance = prepare_motion(self.config, self.rig, args, scale, mass)
         except MotionRefused as exc:
             raise CommandError(exc.code, str(exc)) from None
         ctrl = self._new_controller(kind, desired)  # proves the pair loads before anything changes
@@ -312,7 +313,7 @@ class ServiceCore:
         if mass != self.specimen_mass_kg and self.config.driver.backend == "sim":
             new_driver = self._driver_factory(self.config, self.plant_params, mass)
             check_clock(self.config, new_driver)
-        limits = safety_limits(self.config, self.plant_params, mass, ctrl.command_limit_v)
+        limits = safety_limits(self.config, self.rig, mass, ctrl.command_limit_v)
         self._post("load", Swap(Supervisor(limits), new_driver))
         if new_driver is not None:
             self.driver = new_driver
@@ -364,7 +365,7 @@ class ServiceCore:
         # (e.g. ku_min above ku_max) is refused here, not at start.
         for kind in CONTROLLER_KINDS:
             try:
-                self._controller_factory(kind, self.dt_s, params=new, plant_params=self.plant_params)
+                self._controller_factory(kind, self.dt_s, params=new, rig=self.rig)
             except Exception as exc:
                 raise CommandError("bad_args", f"params rejected by {kind}: {exc}") from None
         self._controller_params = new
@@ -380,7 +381,7 @@ class ServiceCore:
     def _new_controller(self, kind: str, desired: np.ndarray) -> Any:
         try:
             ctrl = self._controller_factory(kind, self.dt_s, params=self._controller_params,
-                                            plant_params=self.plant_params)
+                                            rig=self.rig)
             ctrl.load(desired)
         except Exception as exc:
             raise CommandError("bad_args", f"controller {kind}: {exc}") from None

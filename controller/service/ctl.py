@@ -355,9 +355,14 @@ def format_status(reply: P.Reply, full: bool = False) -> str:
         if safety.get("hydraulics_off"):
             text += "; HYDRAULICS OFF"
         lines.append(_row("safety", text))
-    op = r.get("operator") if isinstance(r.get("operator"), dict) else {}
-    if op:
-        lines.append(_row("valve", f"{op.get('valve_mode', '?')}; hydraulics {op.get('hydraulics') or '?'}"))
+    if r.get("valve_mode"):
+        lines.append(_row("valve", str(r["valve_mode"])))
+    hyd = r.get("hydraulics")
+    if isinstance(hyd, dict):       # the output as the driver drives it, and the interlock's flag
+        lines.append(_row("hydraulics", f"{hyd.get('on') or '?'}"
+                                        + ("; off output raised" if hyd.get("off_output") else "")))
+    elif hyd:
+        lines.append(_row("hydraulics", str(hyd)))
     for problem in r.get("problems") or ():
         lines.append(_row("PROBLEM", str(problem)))
     trips = safety.get("trips") if isinstance(safety.get("trips"), list) else None

@@ -57,20 +57,36 @@ class Loaded:
                 "peak_acc_m_s2": float(np.max(np.abs(self.desired_acc_m_s2)))}
 
 
-def build_driver(config: ServiceConfig, plant_params: Any, specimen_mass_kg: float) -> Any:
-    """The configured driver (not opened).  Backend options are checked against the
-    driver's constructor so an unknown key is a ConfigError naming it."""
+def load_service_rig(config: ServiceConfig) -> Any:
+    """The rig description ``[rig] path`` names (drivers/rig.toml if empty); a bad file is a
+    ConfigError on ``rig.path``."""
+    from drivers.rig import RigError, load_rig, resolve_rig_path
+
+    try:
+        return load_rig(resolve_rig_path(config.rig.path, config.origin))
+    except RigError as exc:
+        raise ConfigError("rig.path", str(exc)) from None
+
+
+def build_driver(config: ServiceConfig, plant_params: Any, specimen_mass_kg: float,
+                 rig: Any = None) -> Any:
+    """The configured driver (not opened), scaled by the rig description (``rig``, else the
+    one the config names).  Backend options are checked against the driver's constructor so
+    an unknown key is a ConfigError naming it."""
     from drivers import get_driver_class
 
     backend = config.driver.backend
     cls = get_driver_class(backend)
     rate = config.loop.rate_hz
+    rig = rig or load_service_rig(config)
     if backend == "sim":
         sim = config.driver.sim
         return cls(rate_hz=rate, specimen_mass_kg=specimen_mass_kg, seed=sim.seed,
-                   params=plant_params, hold_setpoint_v=sim.hold_setpoint_v)
+                   params=plant_params, hold_setpoint_v=sim.hold_setpoint_v, rig=rig)
     options = dict(getattr(config.driver, backend))
     params = inspect.signature(cls).parameters
+    if "rig" in options:
+        raise ConfigError(f"driver.{backend}.rig", "the rig file is named in [rig] path")
     takes_any = any(p.kind is p.VAR_KEYWORD for p in params.values())
     if not takes_any:
         for k in options:
@@ -79,14 +95,16 @@ def build_driver(config: ServiceConfig, plant_params: Any, specimen_mass_kg: flo
                                   f"(accepted: {', '.join(n for n in params if n != 'rate_hz')})")
     if "rate_hz" in params or takes_any:
         options.setdefault("rate_hz", rate)
+    if "rig" in params or takes_any:
+        options["rig"] = rig
     return cls(**options)
 
 
 def default_controller_factory(kind: str, dt_s: float, *, params: Any = None,
-                               plant_params: Any = None) -> Any:
+                               rig: Any = None) -> Any:
     from controller.api import build_controller
 
-    return build_controller(kind, dt_s, params=params, plant_params=plant_params)
+    return build_controller(kind, dt_s, params=params, rig=rig)
 
 
 # -- record files -------------------------------------------------------------------------
@@ -138,7 +156,7 @@ def _without_content(message: str) -> str:
     return _QUOTED.sub("<...>", message) if ": line " in message or "header" in message else message
 
 
-def prepare_motion(config: ServiceConfig, plant_params: Any, args: Mapping[str, Any],
+def prepare_motion(config: ServiceConfig, rig: Any, args: Mapping[str, Any],
                    scale: float, mass_kg: float) -> tuple[str, np.ndarray, dict]:
     """(name, desired acceleration at the loop rate [m/s^2], provenance) of a ``load``'s
     motion, scaled and checked for feasibility; MotionRefused otherwise."""
@@ -177,20 +195,20 @@ def prepare_motion(config: ServiceConfig, plant_params: Any, args: Mapping[str, 
         raise MotionRefused("bad_args", _without_content(f"record {record!r}: {exc}")) from None
     if config.controller.check_feasibility:
         try:
-            motion.check_feasibility(prepared, plant_params, mass_kg)
+            motion.check_feasibility(prepared, rig, mass_kg)
         except ValueError as exc:
             raise MotionRefused("infeasible", str(exc)) from None
     prov = dict(getattr(prepared, "provenance", {}) or {})
     return prepared.name, np.array(prepared.acc_m_s2, dtype=float), prov
 
 
-def safety_limits(config: ServiceConfig, plant_params: Any, mass_kg: float,
-                  command_limit_v: float = 10.0) -> Any:
+def safety_limits(config: ServiceConfig, rig: Any, mass_kg: float,
+                  command_limit_v: float | None = None) -> Any:
     """The supervisor's limits for this specimen mass (ConfigError if they make no sense)."""
     from controller.service.supervisor import SafetyLimits
 
     try:
-        return SafetyLimits.derive(config.safety, plant_params, mass_kg, config.loop.rate_hz,
+        return SafetyLimits.derive(config.safety, rig, mass_kg, config.loop.rate_hz,
                                    command_limit_v)
     except ValueError as exc:
         raise ConfigError("safety", str(exc)) from None
@@ -265,6 +283,6 @@ def recording_dir_problem(config: ServiceConfig) -> str | None:
     return None
 
 
-__all__ = ["Loaded", "build_driver", "default_controller_factory", "prepare_motion", "MotionRefused",
+__all__ = ["Loaded", "load_service_rig", "build_driver", "default_controller_factory", "prepare_motion", "MotionRefused",
            "checked_record_file", "records_root", "recording_dir_problem", "READER_ARGS",
            "safety_limits", "check_clock", "open_recording", "startup_problems"]

@@ -71,9 +71,39 @@ def telemetry_view(t: tuple) -> dict:
         "overruns": overruns, "loop_cycle": loop_cycle})
 
 
+def console_block(core: Any, health: dict) -> dict[str, Any]:
+    """What a live operator display needs beside the snapshot: the valve mode, the
+    hydraulics, every limit with its value (a load may change them, so they are read here,
+    not from the config), the table's ratings that the feasibility check uses, and where
+    the records, the recordings and the plant parameters are on this host."""
+    from pathlib import Path
+
+    lim = core.limits
+    cfg = core.config
+    t = core.plant_params.table
+    return {
+        "valve_mode": health.get("mode"),
+        "hydraulics": {"on": health.get("hydraulics"), "off_output": core.loop.hydraulics_off},
+        "limits": {"stroke_m": lim.stroke_m, "stop_within_m": lim.stop_within_m,
+                   "velocity_limit_m_s": lim.velocity_limit_m_s,
+                   "accel_limit_m_s2": lim.accel_limit_m_s2,
+                   "force_limit_n": lim.force_limit_n, "piston_area_m2": lim.piston_area_m2,
+                   "command_limit_v": lim.valve_saturation_v / cfg.safety.valve_saturation_frac,
+                   "valve_saturation_v": lim.valve_saturation_v,
+                   "tracking_rms_m_s2": lim.tracking_rms_m_s2,
+                   "max_consecutive_overruns": cfg.loop.max_consecutive_overruns},
+        "ratings": {"stroke_m": t.stroke_m, "velocity_limit_m_s": t.velocity_limit_m_s,
+                    "force_limit_n": t.force_limit_n},
+        "paths": {"records_dir": cfg.controller.records_dir,
+                  "recording_dir": str(Path(cfg.recording.dir).resolve()),
+                  "plant_params_path": cfg.plant.params_path,
+                  "check_feasibility": cfg.controller.check_feasibility},
+    }
+
+
 def status_view(core: Any) -> dict[str, Any]:
-    """The ``status`` snapshot: state, loaded motion, run progress, timing, safety, and the
-    operator block (valve mode, hydraulics, the active limits, start-up problems)."""
+    """The ``status`` snapshot: state, loaded motion, run progress, timing, safety, the
+    console block (valve mode, hydraulics, limits, ratings, paths) and start-up problems."""
     lp = core.loop
     sup = lp.supervisor
     run = lp.run
@@ -102,13 +132,7 @@ def status_view(core: Any) -> dict[str, Any]:
     if lp.driver_open_error:
         health["open_error"] = lp.driver_open_error
     out["driver"] = health
-    mode = getattr(core.driver, "mode", None)
-    out["operator"] = {
-        "valve_mode": getattr(mode, "value", mode),
-        "hydraulics": health.get("hydraulics"),
-        "hydraulics_off_latched": lp.hydraulics_off,
-        "limits": core.limits.as_dict(),
-    }
+    out.update(console_block(core, health))
     out["problems"] = core.problems()
     if run is not None:
         out["run"] = {"run_id": run.run_id, "k": run.controller.k,
