@@ -335,7 +335,10 @@ def test_a_daq_backend_without_nidaqmx_is_reported_at_start(tmp_path, logs):  # 
     import importlib.util
     if importlib.util.find_spec("nidaqmx") is not None:
         pytest.skip("nidaqmx is installed here")
+    from drivers.rig import DEFAULT_RIG_PATH
+
     cfg = parse_config({"loop": {"clock": "driver"}, "driver": {"backend": "daq"},
+                        "rig": {"path": str(DEFAULT_RIG_PATH)},
                         "recording": {"dir": str(tmp_path / "runs")}})
     core = ServiceCore(cfg).start()
     try:
