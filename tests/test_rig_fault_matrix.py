@@ -136,7 +136,7 @@ def measure(fault: Fault, tmp_path) -> FaultRecord:
         for _ in range(100):
             drv.read()
         final_mode = drv.mode.value
-        hydraulics = "off" if core.status()["hydraulics"] == "off" else "on"
+        hydraulics = "off" if core.status()["hydraulics"]["on"] == "off" else "on"
     finally:
         core.close()
 

@@ -148,7 +148,7 @@ def test_an_interlock_unloads_the_supply_and_status_shows_it(tmp_path):
     cfg = parse_config({"loop": {"clock": "lockstep"}, "recording": {"dir": str(tmp_path)}})
     core = ServiceCore(cfg, driver_factory=factory).start()
     try:
-        assert core.status()["hydraulics"] == "on"
+        assert core.status()["hydraulics"]["on"] == "on"
         t = np.arange(2000) / 1000.0
         core.handle("load", {"desired_acc_m_s2": (np.sin(2 * np.pi * t) * np.sin(np.pi * t / 2) ** 2).tolist()})
         core.handle("arm")
@@ -157,13 +157,13 @@ def test_an_interlock_unloads_the_supply_and_status_shows_it(tmp_path):
         result = core.wait_run_finished(n0, timeout_s=60)
         assert result["end_reason"] == "interlock:sensor_nan"
         st = core.status()
-        assert st["hydraulics"] == "off" and st["safety"]["hydraulics_off"]
+        assert st["hydraulics"] == {"on": "off", "off_output": True} and st["safety"]["hydraulics_off"]
         shown = format_status(Reply("1", True, core.state.value, 0, st))
         assert re.search(r"^hydraulics\s+off$", shown, re.M), shown
         assert drivers[-1].plant.supply_pressure_pa == P_OFF
         drivers[-1].from_seq = 10 ** 9       # the sensor is repaired
         core.handle("reset")
-        assert core.state is State.IDLE and core.status()["hydraulics"] == "on"
+        assert core.state is State.IDLE and core.status()["hydraulics"]["on"] == "on"
         assert drivers[-1].plant.supply_pressure_pa == H.supply_pressure_pa
     finally:
         core.close()

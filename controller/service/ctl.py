@@ -358,9 +358,8 @@ def format_status(reply: P.Reply, full: bool = False) -> str:
     if r.get("valve_mode"):
         lines.append(_row("valve", str(r["valve_mode"])))
     hyd = r.get("hydraulics")
-    if isinstance(hyd, dict):       # the output as the driver drives it, and the interlock's flag
-        lines.append(_row("hydraulics", f"{hyd.get('on') or '?'}"
-                                        + ("; off output raised" if hyd.get("off_output") else "")))
+    if isinstance(hyd, dict):       # the output as the driver drives it ("safety" shows the flag)
+        lines.append(_row("hydraulics", str(hyd.get("on") or "?")))
     elif hyd:
         lines.append(_row("hydraulics", str(hyd)))
     for problem in r.get("problems") or ():
