@@ -315,7 +315,7 @@ def test_json_log_lines_write_nan_as_null(capsys):
 def test_status_has_the_console_block(make_core):  # noqa: F811
     core = make_core()
     st = core.status()
-    assert st["valve_mode"] == "disabled" and st["hydraulics"] == {"on": "on", "off_output": False}
+    assert st["valve_mode"] == "disabled" and st["hydraulics"] == {"output": "on", "off_output": False}
     assert st["limits"]["stroke_m"] == pytest.approx(core.limits.stroke_m)
     assert st["problems"] == []
     core.handle("arm")
@@ -370,7 +370,7 @@ def test_ctl_status_shows_the_valve_and_the_problems():
     from controller.service.ctl import format_status
 
     reply = P.Reply("c:1", True, "IDLE", 0, result={
-        "state": "IDLE", "valve_mode": "disabled", "hydraulics": {"on": "on", "off_output": False},
+        "state": "IDLE", "valve_mode": "disabled", "hydraulics": {"output": "on", "off_output": False},
         "problems": ["recording: recording directory /x is not writable; start will be refused"]})
     lines = format_status(reply).splitlines()
     assert "valve        disabled" in lines and "hydraulics   on" in lines

@@ -358,8 +358,8 @@ def format_status(reply: P.Reply, full: bool = False) -> str:
     if r.get("valve_mode"):
         lines.append(_row("valve", str(r["valve_mode"])))
     hyd = r.get("hydraulics")
-    if isinstance(hyd, dict):       # the output as the driver drives it ("safety" shows the flag)
-        lines.append(_row("hydraulics", str(hyd.get("on") or "?")))
+    if isinstance(hyd, dict) and hyd.get("output"):   # as the driver drives it ("safety" shows the flag)
+        lines.append(_row("hydraulics", str(hyd["output"])))
     elif hyd:
         lines.append(_row("hydraulics", str(hyd)))
     for problem in r.get("problems") or ():

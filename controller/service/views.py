@@ -74,16 +74,20 @@ def telemetry_view(t: tuple) -> dict:
 def console_block(core: Any, health: dict) -> dict[str, Any]:
     """What a live operator display needs beside the snapshot: the valve mode, the
     hydraulics, every limit with its value (a load may change them, so they are read here,
-    not from the config), the table's ratings that the feasibility check uses, and where
-    the records, the recordings and the plant parameters are on this host."""
+    not from the config), the table's ratings that the feasibility check uses (the rig
+    file's), and where the records, the recordings, the rig file and the plant parameters
+    are on this host."""
     from pathlib import Path
 
     lim = core.limits
     cfg = core.config
-    t = core.plant_params.table
+    t = core.rig.table
     return {
         "valve_mode": health.get("mode"),
-        "hydraulics": {"on": health.get("hydraulics"), "off_output": core.loop.hydraulics_off},
+        # output: the hydraulics output as the driver last drove it ("on"/"off");
+        # off_output: the loop raised hydraulics-off (an interlock), until a reset.
+        "hydraulics": {"output": health.get("hydraulics", "unknown"),
+                       "off_output": core.loop.hydraulics_off},
         "limits": {"stroke_m": lim.stroke_m, "stop_within_m": lim.stop_within_m,
                    "velocity_limit_m_s": lim.velocity_limit_m_s,
                    "accel_limit_m_s2": lim.accel_limit_m_s2,
@@ -97,6 +101,7 @@ def console_block(core: Any, health: dict) -> dict[str, Any]:
         "paths": {"records_dir": cfg.controller.records_dir,
                   "recording_dir": str(Path(cfg.recording.dir).resolve()),
                   "plant_params_path": cfg.plant.params_path,
+                  "rig_path": str(Path(core.rig.origin).resolve()),
                   "check_feasibility": cfg.controller.check_feasibility},
     }
 
