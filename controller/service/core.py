@@ -40,16 +40,17 @@ import structlog
 from controller.service import views
 from controller.service.dispatch import Dispatcher
 from controller.service.commands import COMMANDS, ArgumentError
-from controller.service.config import CONTROLLER_KINDS, ServiceConfig, to_dict
+from controller.service.config import CONTROLLER_KINDS, ConfigError, ServiceConfig, to_dict
 from controller.service.lifecycle import MOVING, IllegalTransition, State, check_command
+from controller.service.clocks import ClockMismatch
 from controller.service.loop import ControlLoop, Refused, Run, Swap
 from controller.service.param_ranges import ParamError, apply_changes, params_dict, ranges_dict
-from controller.service.prepare import (Loaded, MotionRefused, build_driver, check_clock,
+from controller.service.prepare import (Loaded, MotionRefused, build_driver,
                                         default_controller_factory, load_service_rig,
                                         open_recording, prepare_motion, safety_limits,
                                         startup_problems)
 from controller.service.recorder import RecordingError, git_revision
-from controller.service.supervisor import Supervisor
+from controller.service.supervisor import SafetyActions, Supervisor
 
 log = structlog.get_logger("controller.service")
 
@@ -132,7 +133,7 @@ class ServiceCore:
             post_trip_s=config.recording.post_trip_s,
             interlock_action=config.safety.interlock_action,
             telemetry_rate_hz=config.operator.telemetry_rate_hz)
-        check_clock(config, self.driver)
+        self._check_clock(self.driver)
 
     # -- lifecycle of the service ---------------------------------------------------------------
     def start(self) -> "ServiceCore":
@@ -312,7 +313,7 @@ class ServiceCore:
         new_driver = None
         if mass != self.specimen_mass_kg and self.config.driver.backend == "sim":
             new_driver = self._driver_factory(self.config, self.plant_params, mass)
-            check_clock(self.config, new_driver)
+            self._check_clock(new_driver)
         limits = safety_limits(self.config, self.rig, mass, ctrl.command_limit_v)
         self._post("load", Swap(Supervisor(limits), new_driver))
         if new_driver is not None:
@@ -378,6 +379,12 @@ class ServiceCore:
         return views.status_view(self)
 
     # -- preparation (command worker) --------------------------------------------------------------
+    def _check_clock(self, driver: Any) -> None:
+        try:
+            self.loop.clock.check_driver(driver)
+        except ClockMismatch as exc:
+            raise ConfigError("loop.clock", str(exc)) from None
+
     def _new_controller(self, kind: str, desired: np.ndarray) -> Any:
         try:
             ctrl = self._controller_factory(kind, self.dt_s, params=self._controller_params,
@@ -395,14 +402,11 @@ class ServiceCore:
             raise CommandError("recording_failed", str(exc)) from None
 
     def _emergency_valve_safe(self) -> None:
-        """Valve safe from the caller's thread: only when the loop cannot do it."""
-        try:
-            if self.config.safety.interlock_action == "disable":
-                self.driver.disable()
-            else:
-                self.driver.hold()
-        except Exception as exc:
-            log.error("emergency_valve_failed", message=str(exc))
+        """Valve safe and hydraulics off from the caller's thread: only when the loop cannot
+        do it (the safety module's interlock action, the same the loop takes)."""
+        SafetyActions(self.config.safety.interlock_action,
+                      lambda ev: log.error(ev["event"], message=ev["message"])
+                      ).make_safe(self.driver)
         log.warning("emergency_valve_safe", state=self.state.value)
 
 

@@ -68,9 +68,11 @@ class Dispatcher:
             try:
                 kind = item[0]
                 if kind == "telemetry":
+                    frames = self.core.loop.telemetry.frames()  # typed frames from the loop's ring
                     cb = self.core.on_telemetry
                     if cb is not None:
-                        cb(views.telemetry_view(item[1]))
+                        for frame in frames:
+                            cb(views.telemetry_view(frame.to_message()))
                 elif kind == "event":
                     self._log_event(item[1])
                     self.publish_event(item[1])

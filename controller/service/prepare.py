@@ -214,18 +214,6 @@ def safety_limits(config: ServiceConfig, rig: Any, mass_kg: float,
         raise ConfigError("safety", str(exc)) from None
 
 
-def check_clock(config: ServiceConfig, driver: Any) -> None:
-    """ConfigError unless the driver can run under the configured clock policy."""
-    clock = config.loop.clock
-    if clock == "lockstep" and not getattr(driver, "lockstep", False):
-        raise ConfigError("loop.clock", f"lockstep needs a lockstep driver; "
-                                        f"{type(driver).__name__} is not")
-    if clock == "driver" and (not getattr(driver, "paces_loop", False)
-                              or getattr(driver, "lockstep", False)):
-        raise ConfigError("loop.clock", f"clock = \"driver\" needs a driver whose read waits "
-                                        f"for the hardware; {type(driver).__name__} does not")
-
-
 def open_recording(config: ServiceConfig, loaded: Any, signals: tuple, run_id: str,
                    git_rev: str, params: dict, limits: dict) -> Any:
     """The run's HDF5 recording with its provenance attributes, or None when recording is
@@ -285,4 +273,4 @@ def recording_dir_problem(config: ServiceConfig) -> str | None:
 
 __all__ = ["Loaded", "load_service_rig", "build_driver", "default_controller_factory", "prepare_motion", "MotionRefused",
            "checked_record_file", "records_root", "recording_dir_problem", "READER_ARGS",
-           "safety_limits", "check_clock", "open_recording", "startup_problems"]
+           "safety_limits", "open_recording", "startup_problems"]

@@ -6,7 +6,7 @@ with the supervisor's ``cycle``); this module turns them into the operator proto
 * every number is finite or nil: NaN and infinities become ``None`` (JSON ``null``), so
   telemetry, replies and the JSON log lines are valid JSON for any console;
 * the three counters keep three names: ``loop_cycle`` (cycles of the control loop since the
-  service started: telemetry, events), ``supervisor_cycle`` (checks of the supervisor since it
+  service started: telemetry, events; the loop's own frames call it ``cycle``), ``supervisor_cycle`` (checks of the supervisor since it
   was built at start-up or the last ``load``: trips) and ``cycle`` (the recording's channel,
   cycles since the start of the run).
 
@@ -20,8 +20,6 @@ import math
 from typing import Any
 
 from controller.service.supervisor import cause_names
-
-_GAINS = ("kp_disp_1_s2", "kp_vel_1_s", "ku")
 
 
 def finite(obj: Any) -> Any:
@@ -56,19 +54,12 @@ def event_view(ev: dict) -> dict:
     return finite(out)
 
 
-def telemetry_view(t: tuple) -> dict:
-    """The loop's telemetry tuple as the protocol's ``telemetry`` map."""
-    (t_s, state, d, a, p, u, a_ref, scale, flags, latched, v, k, n, overruns, loop_cycle,
-     signals) = t
-    sig = signals or {}
-    return finite({
-        "t_s": t_s, "state": state, "k": k, "n_samples": n, "acc_des_m_s2": a_ref,
-        "acc_meas_m_s2": a, "disp_m": d, "dp_pa": p, "valve_cmd_v": u,
-        "disp_ref_m": sig.get("r_d_m"),
-        "gains": {g: sig[g] for g in _GAINS if g in sig},
-        "signals": sig, "ref_scale": scale, "velocity_m_s": v,
-        "safety_flags": cause_names(flags), "safety_latched": cause_names(latched),
-        "overruns": overruns, "loop_cycle": loop_cycle})
+def telemetry_view(message: dict) -> dict:
+    """A telemetry frame's message (``TelemetryFrame.to_message``) as the protocol names it."""
+    out = dict(message)
+    if "cycle" in out:
+        out["loop_cycle"] = out.pop("cycle")
+    return finite(out)
 
 
 def console_block(core: Any, health: dict) -> dict[str, Any]:
