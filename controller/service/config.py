@@ -130,10 +130,12 @@ class ControllerConfig:
                            "controller/params/tvc_paper.toml")
     tuned_path: str = _key("", "", "tuned controller parameters; empty = "
                            "controller/params/tuned.toml")
-    records_dir: str = _key("", "", "ground-motion directory for manifest names; empty = the "
-                            "motion module's default")
+    records_dir: str = _key("", "", "ground-motion directory: manifest names and the only place "
+                            "a `load` reads record files from; empty = the motion module's default")
     check_feasibility: bool = _key(True, "", "refuse a `load` whose record exceeds the "
                                    "table's stroke, velocity or force")
+    max_record_bytes: int = _key(64 * 2**20, "B", "largest record file a `load` reads (files "
+                                 "must be regular files under records_dir)", ge=1024, le=2**31)
 
 
 @dataclass(frozen=True)
@@ -443,17 +445,25 @@ def configure_logging(cfg: LoggingConfig | None = None, *, fmt: str | None = Non
 
     cfg = cfg or LoggingConfig()
     fmt = fmt or cfg.format
-    renderer = (structlog.processors.JSONRenderer(sort_keys=True) if fmt == "json"
+    # allow_nan=False: a log line is strict JSON; _finite_fields has made NaN and inf null.
+    renderer = (structlog.processors.JSONRenderer(sort_keys=True, allow_nan=False) if fmt == "json"
                 else structlog.dev.ConsoleRenderer(colors=False))
     # stderr: stdout stays free for a command's own output (ctl, bench, scripts).
     structlog.configure(
         logger_factory=structlog.PrintLoggerFactory(sys.stderr),
         processors=[structlog.processors.add_log_level,
                     structlog.processors.TimeStamper(fmt="iso", utc=True),
-                    structlog.processors.format_exc_info, renderer],
+                    structlog.processors.format_exc_info, _finite_fields, renderer],
         wrapper_class=structlog.make_filtering_bound_logger(
             getattr(logging, cfg.level.upper())),
         cache_logger_on_first_use=False)
+
+
+def _finite_fields(_logger: Any, _method: str, event: dict) -> dict:
+    """structlog processor: NaN and infinities become None, which JSON writes as null."""
+    from controller.service.views import finite
+
+    return finite(event)
 
 
 def _rows(cls: type, prefix: str):
