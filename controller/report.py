@@ -79,6 +79,16 @@ def load_run(path: Path) -> dict:
         for name in per_cycle:
             rec[name] = rec[name][keep]
         rec["signals"] = {k: v[keep] for k, v in rec["signals"].items()}
+    rec["drive_acc_m_s2"] = rec["desired_acc_m_s2"]
+    ref = rec["motion"].get("reference_acc_m_s2")
+    if ref is not None:
+        # A drive file's run: the controller played the drive, the test is judged against
+        # the desired reference, sample for sample (the RUNNING rows are motion steps 0..n-1).
+        m = min(ref.size, rec["t_s"].size)
+        if m < rec["t_s"].size:
+            raise ReportError(f"{path}: {rec['t_s'].size} RUNNING rows for a desired reference "
+                              f"of {ref.size} samples")
+        rec["desired_acc_m_s2"] = ref[:m] * rec["ref_scale"]
     return rec
 
 

@@ -58,7 +58,7 @@ def _arg(kind: Any, doc: str, *, flag: str | None = None, metavar: str | None = 
 
 
 class LoadArgs(Args):
-    """Arguments of ``load``: exactly one of ``record`` or ``desired_acc_m_s2``."""
+    """Arguments of ``load``: exactly one of ``record``, ``desired_acc_m_s2`` or ``drive``."""
 
     record: _arg(str, "manifest name (elcentro, kobe, nacc1, ...) or a record file under the "
                       "configured records directories", min_length=1, max_length=256) = UNSET
@@ -67,6 +67,11 @@ class LoadArgs(Args):
                            "period (scripted motions; over the wire the 64 KiB frame limit "
                            "bounds the length to about 7000)", cli=False,
                            min_length=2, max_length=MAX_SCRIPT_SAMPLES) = UNSET
+    drive: _arg(str, "drive file (HDF5 from shaketable iterate or identify) under the records "
+                     "directory: the controller plays its drive, the recording keeps its desired "
+                     "reference and the report judges the run against it; refused if made for "
+                     "another rate, rig, specimen mass or controller", metavar="FILE",
+                min_length=1, max_length=256) = UNSET
     name: _arg(str, "name of a desired_acc_m_s2 motion (recordings, status)", cli=False,
                min_length=1, max_length=64) = UNSET
     scale: _arg(float, "amplitude scale of the record [1]", gt=0.0, le=10.0) = UNSET

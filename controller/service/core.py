@@ -43,6 +43,7 @@ from controller.service.commands import COMMANDS, ArgumentError
 from controller.service.config import CONTROLLER_KINDS, ConfigError, ServiceConfig, to_dict
 from controller.service.lifecycle import MOVING, IllegalTransition, State, check_command
 from controller.service.clocks import ClockMismatch
+from controller.service.drives import prepare_drive
 from controller.service.loop import ControlLoop, Refused, Run, Swap
 from controller.service.param_ranges import ParamError, apply_changes, params_dict, ranges_dict
 from controller.service.prepare import (Loaded, MotionRefused, build_driver,
@@ -305,8 +306,15 @@ class ServiceCore:
         # specimen is what it is, and mass_kg declares it for the feasibility check, the
         # safety limits and the recording.
         mass = args.get("mass_kg", self.specimen_mass_kg)
+        reference = None
         try:
-            name, desired, provenance = prepare_motion(self.config, self.rig, args, scale, mass)
+            if "drive" in args:
+                if "record" in args or "desired_acc_m_s2" in args:
+                    raise MotionRefused("bad_args", "give one of record, desired_acc_m_s2 or drive")
+                name, desired, reference, provenance = prepare_drive(self.config, args, scale,
+                                                                     mass, kind)
+            else:
+                name, desired, provenance = prepare_motion(self.config, self.rig, args, scale, mass)
         except MotionRefused as exc:
             raise CommandError(exc.code, str(exc)) from None
         ctrl = self._new_controller(kind, desired)  # proves the pair loads before anything changes
@@ -320,7 +328,7 @@ class ServiceCore:
             self.driver = new_driver
         self.specimen_mass_kg = mass
         self.limits = limits
-        self.loaded = Loaded(name, kind, desired, scale, mass, provenance)
+        self.loaded = Loaded(name, kind, desired, scale, mass, provenance, reference)
         log.info("motion_loaded", **self.loaded.summary())
         return {"state": self.state.value, **self.loaded.summary(),
                 "duration_s": desired.size * self.dt_s}

@@ -49,6 +49,9 @@ class Loaded:
     scale: float
     mass_kg: float
     provenance: dict
+    #: The test's desired acceleration when ``desired_acc_m_s2`` is a drive (drive file),
+    #: else None: the recording keeps it, and the report judges the run against it.
+    reference_acc_m_s2: np.ndarray | None = None
 
     def summary(self) -> dict[str, Any]:
         n = int(self.desired_acc_m_s2.size)
@@ -162,8 +165,8 @@ def prepare_motion(config: ServiceConfig, rig: Any, args: Mapping[str, Any],
     motion, scaled and checked for feasibility; MotionRefused otherwise."""
     rate_hz = config.loop.rate_hz
     if ("record" in args) == ("desired_acc_m_s2" in args):
-        raise MotionRefused("bad_args", "give exactly one of record (manifest name or file) "
-                                        "or desired_acc_m_s2")
+        raise MotionRefused("bad_args", "give exactly one of record (manifest name or file), "
+                                        "desired_acc_m_s2 or drive")
     if "desired_acc_m_s2" in args:
         acc = np.asarray(args["desired_acc_m_s2"], dtype=float) * scale
         name = str(args.get("name", "array"))
@@ -239,7 +242,8 @@ def open_recording(config: ServiceConfig, loaded: Any, signals: tuple, run_id: s
         "valve_mode_codes_json": VALVE_MODE_CODES,
     }
     return Recording(recording_path(rc.dir, loaded.name, loaded.kind), signals, attrs,
-                     loaded.desired_acc_m_s2, config.loop.rate_hz, rc.flush_interval_s)
+                     loaded.desired_acc_m_s2, config.loop.rate_hz, rc.flush_interval_s,
+                     reference_acc_m_s2=loaded.reference_acc_m_s2)
 
 
 def startup_problems(config: ServiceConfig) -> list[str]:

@@ -12,7 +12,10 @@ Layout of a recording (every dataset has ``unit`` and ``description`` attributes
     /<channel>                1-D, one row per cycle (see CHANNELS)
     /signals/<name>           the controller's internal signals (controller.SIGNALS: drive,
                               reference generator, adaptive gains, ...)
-    /motion/desired_acc_m_s2  the whole prepared motion as loaded
+    /motion/desired_acc_m_s2  the whole prepared motion as loaded (a drive file's drive: what
+                              the controller was given)
+    /motion/reference_acc_m_s2  only for a drive file: the test's desired acceleration, which
+                              the report judges the run against
     /events                   JSON strings: state changes, trips, run start and end
 
 Crash safety: the file is opened with ``libver='latest'`` and switched to SWMR mode once
@@ -114,6 +117,7 @@ class Recording:
         signal_names: the controller's SIGNALS (one extra column each).
         attrs: root attributes (strings, numbers; dicts are stored as JSON).
         desired_acc_m_s2: the whole prepared motion, stored once.
+        reference_acc_m_s2: a drive file's desired reference (None: the motion is its own).
         rate_hz: loop rate; with ``flush_interval_s`` it sets the block length.
         flush_interval_s: bound on the data a crash may lose; the loop submits its block at
             least every half of it (:attr:`handover_s`).
@@ -121,7 +125,7 @@ class Recording:
 
     def __init__(self, path: str | Path, signal_names: tuple[str, ...], attrs: Mapping[str, Any],
                  desired_acc_m_s2: np.ndarray, rate_hz: float, flush_interval_s: float = 1.0,
-                 pool_blocks: int = 8):
+                 pool_blocks: int = 8, reference_acc_m_s2: np.ndarray | None = None):
         import h5py  # imported here so importing the service does not pull in HDF5
 
         self.path = Path(path)
@@ -160,6 +164,12 @@ class Recording:
             ds = m.create_dataset("desired_acc_m_s2", data=np.asarray(desired_acc_m_s2, float))
             ds.attrs["unit"] = "m/s^2"
             ds.attrs["description"] = "prepared desired table acceleration, as loaded"
+            if reference_acc_m_s2 is not None:
+                ds.attrs["description"] = "drive given to the controller (drive file), as loaded"
+                ds = m.create_dataset("reference_acc_m_s2",
+                                      data=np.asarray(reference_acc_m_s2, float))
+                ds.attrs["unit"] = "m/s^2"
+                ds.attrs["description"] = "desired table acceleration of the test (drive file)"
             ds = f.create_dataset("events", (0,), maxshape=(None,), chunks=(64,),
                                   dtype=h5py.string_dtype())
             ds.attrs["unit"] = ""

@@ -1,0 +1,89 @@
+"""Runs on the service: a drive played by ``shaketable serve`` over ZeroMQ, measured from its
+recording.
+
+:func:`service_run_drive` makes the ``run_drive(drive, k)`` of
+:func:`controller.accuracy.iterate.iterate` (the same update rule and divergence monitor as
+offline): each run writes the drive as a drive file into the service's records directory,
+``load``s it, ``arm``s, ``start``s, waits for the run's end and reads the table acceleration
+of its RUNNING rows from the recording (the recording must be readable from here: the service
+runs on this machine).  A run that does not complete (trip, operator stop) ends the iteration
+with :class:`ServiceRunError`; its recording stays where the service wrote it.
+
+Off the real-time path: an operator client like ``shaketable ctl``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from controller.accuracy.drivefile import DriveFile, save_drive
+
+
+class ServiceRunError(RuntimeError):
+    """A run on the service did not complete; the message says why."""
+
+
+def wait_run_end(client: Any, run_id: str, timeout_s: float) -> dict:
+    """The service's ``last_run`` once it names ``run_id`` (ServiceRunError after ``timeout_s``)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        last = client.check("status").get("last_run") or {}
+        if last.get("run_id") == run_id:
+            return last
+        if time.monotonic() > deadline:
+            raise ServiceRunError(f"run {run_id} did not end within {timeout_s:g} s")
+        time.sleep(0.05)
+
+
+def play_on_service(client: Any, drive_path: Path, records_dir: Path, *, mass_kg: float,
+                    controller: str, timeout_s: float) -> dict:
+    """Load ``drive_path`` (under ``records_dir``), run it, and return the recording read by
+    :func:`controller.report.load_run` (RUNNING rows; desired = the drive's reference) with
+    its ``recording_path``."""
+    from controller.report import load_run
+
+    client.check("load", drive=str(Path(drive_path).relative_to(records_dir)), mass_kg=mass_kg,
+                 controller=controller)
+    if client.check("status")["state"] != "armed":
+        client.check("arm")
+    run_id = client.check("start")["run_id"]
+    last = wait_run_end(client, run_id, timeout_s)
+    if last.get("end_reason") != "completed":
+        raise ServiceRunError(f"run {run_id} ended {last.get('end_reason')!r}, not completed "
+                              f"(recording {last.get('recording')})")
+    rec = load_run(Path(last["recording"]))
+    rec["recording_path"] = last["recording"]
+    return rec
+
+
+def service_run_drive(client: Any, records_dir: Path, desired_m_s2: np.ndarray, rate_hz: float,
+                      provenance: dict, *, timeout_s: float = 600.0
+                      ) -> Callable[[np.ndarray, int], np.ndarray]:
+    """``run_drive(drive, k)`` for :func:`iterate`: run k's drive file is
+    ``<records_dir>/drive_<UTC time>_<k>.h5`` (provenance + ``iteration``), judged against
+    ``desired_m_s2`` (the motion at the iteration's amplitude)."""
+    records_dir = Path(records_dir)
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    desired = np.asarray(desired_m_s2, dtype=float)
+
+    def run_drive(drive: np.ndarray, k: int) -> np.ndarray:
+        path = records_dir / f"drive_{stamp}_{k:02d}.h5"
+        save_drive(DriveFile(np.asarray(drive, float), desired, rate_hz,
+                             {**provenance, "iteration": k}), path)
+        rec = play_on_service(client, path, records_dir, mass_kg=provenance["specimen_mass_kg"],
+                              controller=provenance["controller"], timeout_s=timeout_s)
+        acc = np.asarray(rec["acc_m_s2"], dtype=float)
+        if acc.size != desired.size:
+            raise ServiceRunError(f"run {k} recorded {acc.size} RUNNING samples for a drive of "
+                                  f"{desired.size}")
+        return acc
+
+    return run_drive
+
+
+__all__ = ["ServiceRunError", "play_on_service", "service_run_drive", "wait_run_end"]

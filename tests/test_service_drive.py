@@ -1,0 +1,92 @@
+"""A drive file loaded on the service (real ZeroMQ, lockstep sim): the controller plays the
+drive, the recording keeps the desired reference, the report judges against it, and every bad
+drive file is refused in one line while the service keeps running."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller.accuracy.drivefile import DriveFile, save_drive
+from controller.accuracy.service_runs import play_on_service
+from controller.metrics import nrms_time_pct
+from controller.motion import prepare, resolve
+from controller.report import summarize_recording
+from controller.service.client import CommandRefused, OperatorClient
+from controller.service.recorder import read_recording
+
+RATE_HZ = 1000.0
+MASS_KG = 2500.0
+KIND = "mrac+tvc"
+PROV = {"record": "nacc1", "rig": "sim:committed", "specimen_mass_kg": MASS_KG, "controller": KIND}
+
+
+@pytest.fixture
+def svc(operator_service, tmp_path):
+    records = tmp_path / "records"
+    records.mkdir()
+    client, _ = operator_service({"loop": {"clock": "lockstep", "rate_hz": int(RATE_HZ)},
+                                  "driver": {"sim": {"seed": 5}},
+                                  "controller": {"records_dir": str(records)}})
+    return client, records
+
+
+def desired() -> np.ndarray:
+    return np.asarray(prepare(resolve("nacc1"), RATE_HZ).acc_m_s2, dtype=float)
+
+
+def test_a_drive_file_drives_the_controller_and_the_report_judges_the_desired(svc):
+    client, records = svc
+    d = desired()
+    drive = 1.2 * d          # a drive distinct from the desired, as an iterated one is
+    save_drive(DriveFile(drive, d, RATE_HZ, PROV), records / "drive.h5")
+    rec = play_on_service(client, records / "drive.h5", records, mass_kg=MASS_KG, controller=KIND,
+                          timeout_s=120.0)
+    assert rec["t_s"].size == d.size
+    np.testing.assert_array_equal(rec["drive_acc_m_s2"], drive)       # what the controller got
+    np.testing.assert_array_equal(rec["desired_acc_m_s2"], d)         # what the test is judged on
+    raw = read_recording(rec["recording_path"])
+    np.testing.assert_array_equal(raw["motion"]["reference_acc_m_s2"], d)
+    np.testing.assert_array_equal(raw["motion"]["desired_acc_m_s2"], drive)
+    m = summarize_recording(rec)
+    assert m["nrms_time_pct"] == pytest.approx(nrms_time_pct(d, rec["acc_m_s2"]), rel=1e-9)
+    assert m["nrms_time_pct"] != pytest.approx(nrms_time_pct(drive, rec["acc_m_s2"]), rel=1e-3)
+
+
+def _refusal(client: OperatorClient, **args) -> str:
+    with pytest.raises(CommandRefused) as exc:
+        client.check("load", mass_kg=MASS_KG, controller=KIND, **args)
+    msg = str(exc.value)
+    assert "\n" not in msg
+    return msg
+
+
+def test_bad_drive_files_are_refused_in_one_line_and_the_service_keeps_running(svc, tmp_path):
+    import h5py
+
+    client, records = svc
+    d = desired()[:3000]
+    save_drive(DriveFile(d, d, 500.0, PROV), records / "rate.h5")
+    save_drive(DriveFile(d, d, RATE_HZ, {**PROV, "rig": "can:/etc/shaketable/rig.toml"}), records / "rig.h5")
+    save_drive(DriveFile(d, d, RATE_HZ, {**PROV, "specimen_mass_kg": 10000.0}), records / "mass.h5")
+    save_drive(DriveFile(d, d, RATE_HZ, {**PROV, "controller": "tvc-paper"}), records / "ctrl.h5")
+    with h5py.File(records / "length.h5", "w") as f:
+        f.attrs.update(kind="shaketable-drive", rate_hz=RATE_HZ, **{k: v for k, v in PROV.items()})
+        f["drive_m_s2"], f["desired_m_s2"] = d, d[:-10]
+    with h5py.File(records / "other.h5", "w") as f:
+        f.attrs["kind"] = "shaketable-frf"
+    (records / "text.h5").write_text("not HDF5")
+    save_drive(DriveFile(d, d, RATE_HZ, PROV), tmp_path / "outside.h5")
+    assert "500 Hz" in _refusal(client, drive="rate.h5")
+    assert "rig 'can:" in _refusal(client, drive="rig.h5")
+    assert "10000 kg" in _refusal(client, drive="mass.h5")
+    assert "tvc-paper" in _refusal(client, drive="ctrl.h5")
+    assert "equally long" in _refusal(client, drive="length.h5")
+    assert "not a drive file" in _refusal(client, drive="other.h5")
+    assert "not a readable drive file" in _refusal(client, drive="text.h5")
+    assert "not a motion name and not a file under the records directory" in \
+        _refusal(client, drive="../outside.h5")
+    assert "one of record" in _refusal(client, drive="rig.h5", record="nacc1")
+    save_drive(DriveFile(d, d, RATE_HZ, PROV), records / "good.h5")
+    reply = client.check("load", drive="good.h5", mass_kg=MASS_KG, controller=KIND)
+    assert reply["n_samples"] == d.size and reply["record"] == "nacc1"
