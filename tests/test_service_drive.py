@@ -90,3 +90,47 @@ def test_bad_drive_files_are_refused_in_one_line_and_the_service_keeps_running(s
     save_drive(DriveFile(d, d, RATE_HZ, PROV), records / "good.h5")
     reply = client.check("load", drive="good.h5", mass_kg=MASS_KG, controller=KIND)
     assert reply["n_samples"] == d.size and reply["record"] == "nacc1"
+
+
+def test_iterate_against_the_service_reduces_the_error_as_the_offline_iteration(operator_service, tmp_path):
+    """`shaketable iterate --service`: each drive runs on a lockstep service over ZeroMQ; the
+    errors match the offline iteration (same update function, same plant, same seed) and fall."""
+    import dataclasses
+    import json
+
+    from controller.accuracy.frf import save_frf
+    from controller.accuracy.identify import identify
+    from controller.accuracy.iterate import iterate
+    from controller.accuracy.methods import build_case_controller, make_driver, play
+    from controller.accuracy.params import load_accuracy_params
+    from controller.campaign import Case
+    from controller.cli import main
+
+    seed = 5
+    records = tmp_path / "records"
+    records.mkdir()
+    client, _ = operator_service({"loop": {"clock": "lockstep", "rate_hz": int(RATE_HZ)},
+                                  "driver": {"sim": {"seed": seed}},
+                                  "controller": {"records_dir": str(records)}})
+    params = load_accuracy_params()
+    ident = dataclasses.replace(params.identification, duration_s=120.0)
+    case = Case("identify", MASS_KG, KIND, rate_hz=RATE_HZ)
+    frf, _ = identify(build_case_controller(case), make_driver(case, 3), ident, RATE_HZ,
+                      {"rig": "sim:committed", "specimen_mass_kg": MASS_KG})
+    save_frf(frf, tmp_path / "frf.h5")
+    out = tmp_path / "out"
+    rc = main(["iterate", "--service", client.endpoint, "--records-dir", str(records),
+               "--record", "nacc1", "--mass", str(MASS_KG), "--controller", KIND,
+               "--frf", str(tmp_path / "frf.h5"), "--iterations", "2", "--out", str(out)])
+    summary = json.loads((out / "iterate.json").read_text())
+    served = summary["iteration_nrms_pct"]
+    assert rc == 0 and summary["stopped"] == "completed" and len(served) == 3
+    assert served[2] < served[1] < served[0]
+    assert len(list((records / "drives").glob("drive_*.h5"))) == 3
+
+    # Offline: the same update function on the same plant and sensor seed.
+    ctrl = build_case_controller(Case("nacc1", MASS_KG, KIND, rate_hz=RATE_HZ))
+    run = lambda drive, k: play(ctrl, drive, make_driver(case, seed), False).acc_m_s2  # noqa: E731
+    offline = iterate(desired(), frf, run, params.inverse,
+                      dataclasses.replace(params.iteration, iterations=2)).nrms_pct
+    np.testing.assert_allclose(served, offline, rtol=0.05)

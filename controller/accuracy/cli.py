@@ -51,6 +51,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         p.add_argument("--alpha", type=float, default=None, help="iteration gain (default: params.toml, 0.7)")
         p.add_argument("--iteration-scale", type=float, default=1.0,
                        help="run the iterations at this fraction of the amplitude, then the test at full level")
+        p.add_argument("--service", default=None, metavar="ENDPOINT",
+                       help="run every iteration on a running `shaketable serve` (e.g. tcp://127.0.0.1:5555): "
+                            "each drive is written as a drive file under --records-dir (the service's "
+                            "[controller] records_dir), loaded, run and read back from its recording; needs --frf")
+        p.add_argument("--drive-dir", type=Path, default=None,
+                       help="with --service: folder under --records-dir for the drive files (default <records-dir>/drives)")
+        p.add_argument("--timeout", type=float, default=600.0, help="with --service: seconds one run may take (default 600)")
 
 
 def _case(args, record="identify", method="identify"):
@@ -129,24 +136,35 @@ def _iterate(args) -> int:
     if not 0 < it.alpha <= 1 or it.iterations < 0:
         raise ValueError("--alpha must be in (0, 1] and --iterations >= 0")
     motion = prepare(resolve(args.record, args.records_dir), args.rate_hz, scale=args.scale)
+    if args.service is not None and args.frf is None:
+        raise ValueError("--service needs --frf: a frequency response identified on that rig with the specimen mounted")
     if args.frf is not None:
         frf = load_frf(args.frf)
-        check_frf(frf, rate_hz=args.rate_hz, rig=f"sim:{args.plant}", specimen_mass_kg=args.mass,
+        # On the service the response names the rig; the service refuses a drive for another.
+        rig = frf.provenance.get("rig") if args.service else f"sim:{args.plant}"
+        check_frf(frf, rate_hz=args.rate_hz, rig=rig, specimen_mass_kg=args.mass,
                   controller=args.controller, origin=str(args.frf))
     else:
         frf = identify_specimen(args.controller, args.mass, args.plant, args.inner, args.rate_hz, params)
+    rig = frf.provenance.get("rig", f"sim:{args.plant}") if args.service else f"sim:{args.plant}"
     case = _case(args, motion.name, "iter")
     ctrl = build_case_controller(case)
+    base_prov = {"record": motion.name, "rig": rig, "specimen_mass_kg": args.mass,
+                 "controller": args.controller, "inner": args.inner, "method": "iter"}
+    if args.service is not None:
+        run_drive, play_full = _service_runs(args, motion.acc_m_s2, base_prov)
+    else:
+        def run_drive(drive, k):
+            return play(ctrl, drive, make_driver(case, run_seed(motion.name, args.mass, "iter", k)), False).acc_m_s2
 
-    def run_drive(drive, k):
-        return play(ctrl, drive, make_driver(case, run_seed(motion.name, args.mass, "iter", k)), False).acc_m_s2
+        def play_full(drive):
+            return play(ctrl, drive, make_driver(case, run_seed(motion.name, args.mass, "iter", "full")), False).acc_m_s2
 
     def show(k, e):
         print(f"  iteration {k}: NRMS {e:.3f} %", flush=True)
 
     out = iterate(motion.acc_m_s2, frf, run_drive, params.inverse, it, scale=args.iteration_scale, on_iteration=show)
-    prov = {"record": motion.name, "rig": f"sim:{args.plant}", "specimen_mass_kg": args.mass,
-            "controller": args.controller, "inner": args.inner, "method": "iter", "alpha": it.alpha,
+    prov = {**base_prov, "alpha": it.alpha, "service": args.service,
             "iteration_scale": args.iteration_scale, "iteration_nrms_pct": out.nrms_pct,
             "best_iteration": out.best_iteration, "stopped": out.stopped}
     save_drive(DriveFile(out.full_level_drive_m_s2, np.asarray(motion.acc_m_s2), args.rate_hz, prov),
@@ -154,8 +172,7 @@ def _iterate(args) -> int:
     summary = dict(prov)
     if args.iteration_scale < 1.0:
         from controller.metrics import nrms_time_pct
-        res = play(ctrl, out.full_level_drive_m_s2, make_driver(case, run_seed(motion.name, args.mass, "iter", "full")), False)
-        summary["full_level_nrms_pct"] = nrms_time_pct(motion.acc_m_s2, res.acc_m_s2)
+        summary["full_level_nrms_pct"] = nrms_time_pct(motion.acc_m_s2, play_full(out.full_level_drive_m_s2))
     (args.out / "iterate.json").write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False))
     from controller.accuracy import figures
     figures.error_vs_iteration([{"mass_kg": args.mass, "iteration_nrms_pct": out.nrms_pct}],
@@ -165,6 +182,29 @@ def _iterate(args) -> int:
                                              if "full_level_nrms_pct" in summary else "")
           + f"; wrote {args.out}/drive.h5, iterate.json, iterate.png")
     return 0 if out.stopped == "completed" else 3
+
+
+def _service_runs(args, desired_m_s2, prov):
+    """(run_drive, play_full) on the service ``args.service`` (controller.accuracy.service_runs)."""
+    from controller.accuracy.service_runs import service_run_drive
+    from controller.service.client import OperatorClient
+
+    if args.inner != "paper":
+        raise ValueError("--service runs the service's own controller parameters; --inner applies offline only")
+    if args.records_dir is None:
+        raise ValueError("--service needs --records-dir: the service's [controller] records_dir")
+    root = Path(args.records_dir).resolve()
+    drive_dir = (args.drive_dir or root / "drives").resolve()
+    if root not in drive_dir.parents and drive_dir != root:
+        raise ValueError(f"--drive-dir {drive_dir} is not under --records-dir {root}")
+    drive_dir.mkdir(parents=True, exist_ok=True)
+    client = OperatorClient(args.service, timeout_s=10.0, retries=1)
+    desired = np.asarray(desired_m_s2, dtype=float)
+    iter_drive = service_run_drive(client, root, desired * args.iteration_scale, args.rate_hz, prov,
+                                   drive_dir=drive_dir, timeout_s=args.timeout)
+    full_drive = service_run_drive(client, root, desired, args.rate_hz, {**prov, "level": "full"},
+                                   drive_dir=drive_dir, label="full", timeout_s=args.timeout)
+    return iter_drive, lambda drive: full_drive(drive, 0)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -28,12 +28,16 @@ class ServiceRunError(RuntimeError):
     """A run on the service did not complete; the message says why."""
 
 
-def wait_run_end(client: Any, run_id: str, timeout_s: float) -> dict:
-    """The service's ``last_run`` once it names ``run_id`` (ServiceRunError after ``timeout_s``)."""
+def wait_run_end(client: Any, run_id: str | None, timeout_s: float) -> dict:
+    """The service's ``last_run`` once it names ``run_id`` (any, for None) and the table is
+    back at rest (not RUNNING or STOPPING: the return to centre is over); ServiceRunError
+    after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     while True:
-        last = client.check("status").get("last_run") or {}
-        if last.get("run_id") == run_id:
+        st = client.check("status")
+        last = st.get("last_run") or {}
+        if (run_id is None or last.get("run_id") == run_id) and \
+                st["state"].upper() not in ("RUNNING", "STOPPING"):
             return last
         if time.monotonic() > deadline:
             raise ServiceRunError(f"run {run_id} did not end within {timeout_s:g} s")
@@ -47,9 +51,10 @@ def play_on_service(client: Any, drive_path: Path, records_dir: Path, *, mass_kg
     its ``recording_path``."""
     from controller.report import load_run
 
+    wait_run_end(client, None, timeout_s)
     client.check("load", drive=str(Path(drive_path).relative_to(records_dir)), mass_kg=mass_kg,
                  controller=controller)
-    if client.check("status")["state"] != "armed":
+    if client.check("status")["state"].upper() != "ARMED":
         client.check("arm")
     run_id = client.check("start")["run_id"]
     last = wait_run_end(client, run_id, timeout_s)
@@ -62,17 +67,20 @@ def play_on_service(client: Any, drive_path: Path, records_dir: Path, *, mass_kg
 
 
 def service_run_drive(client: Any, records_dir: Path, desired_m_s2: np.ndarray, rate_hz: float,
-                      provenance: dict, *, timeout_s: float = 600.0
+                      provenance: dict, *, drive_dir: Path | None = None, label: str = "drive",
+                      timeout_s: float = 600.0
                       ) -> Callable[[np.ndarray, int], np.ndarray]:
     """``run_drive(drive, k)`` for :func:`iterate`: run k's drive file is
-    ``<records_dir>/drive_<UTC time>_<k>.h5`` (provenance + ``iteration``), judged against
-    ``desired_m_s2`` (the motion at the iteration's amplitude)."""
+    ``<drive_dir>/<label>_<UTC time>_<k>.h5`` (provenance + ``iteration``; ``drive_dir`` under the
+    service's ``records_dir``, default that itself), judged against ``desired_m_s2`` (the motion
+    at the iteration's amplitude)."""
     records_dir = Path(records_dir)
+    drive_dir = Path(drive_dir or records_dir)
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     desired = np.asarray(desired_m_s2, dtype=float)
 
     def run_drive(drive: np.ndarray, k: int) -> np.ndarray:
-        path = records_dir / f"drive_{stamp}_{k:02d}.h5"
+        path = drive_dir / f"{label}_{stamp}_{k:02d}.h5"
         save_drive(DriveFile(np.asarray(drive, float), desired, rate_hz,
                              {**provenance, "iteration": k}), path)
         rec = play_on_service(client, path, records_dir, mass_kg=provenance["specimen_mass_kg"],
