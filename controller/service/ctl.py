@@ -33,9 +33,10 @@ _SLOW_ACTIONS = ("load", "set-params")
 _BY_ACTION = {c.action: c for c in COMMANDS.values()}
 # Commands whose sub-command has its own positional or display arguments.
 _CUSTOM = ("status", "get_params", "set_params")
-# Arguments ctl asks for although the wire makes them optional (load takes a scripted
-# array instead of a record from Python, never from the command line).
-_REQUIRED = {"load": ("record",)}
+# Arguments ctl asks for although the wire makes them optional.  None now: load takes one of
+# --record or --drive (or a scripted array from Python), and the service refuses neither or
+# both in one line.
+_REQUIRED: dict[str, tuple[str, ...]] = {}
 
 
 def _help(cmd) -> str:
