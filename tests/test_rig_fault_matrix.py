@@ -85,7 +85,8 @@ FAULTS = (
           "does after `operator.heartbeat_timeout_s` of wall time (not included)", "heartbeat",
           sensor="post:heartbeat_lost"),
     Fault("recorder backlog", "the recording's block pool is empty from the onset on (the "
-          "writer a whole pool behind); times from the trip", "recorder", sensor="recorder"),
+          "writer a whole pool behind), a block handover due at the onset", "recorder",
+          sensor="recorder"),
     Fault("controller runaway", "constant +3 V valve command", "stroke", valve_cmd_v=3.0),
     Fault("overspeed", "constant +4 V valve command (1.8 m/s)", "velocity", valve_cmd_v=4.0),
     Fault("acceleration over the limit", "the motion's 5 m/s^2 peak against a 4 m/s^2 limit",
@@ -101,15 +102,29 @@ FAULT_NAMES = [f.name for f in FAULTS]
 #: Faults the loop is told of at the onset; their time counts from the onset sample.
 AT_ONSET = {"nan_disp", "invalid_acc", "dp_full_scale", "stuck_disp", "stuck_acc", "stuck_dp",
             "io_error", "node_silent", "controller_raises", "overrun", "post:abort",
-            "post:heartbeat_lost"}
+            "post:heartbeat_lost", "recorder"}
 
 
-def drain(pool: queue.SimpleQueue) -> None:
-    while True:
-        try:
-            pool.get_nowait()
-        except queue.Empty:
-            return
+def run_dry(loop) -> None:
+    """From now on the recording's block pool is empty whenever the loop takes a block (the
+    writer a whole pool behind), and the loop takes one this cycle: it hands its block over
+    by wall time too, which must not decide the onset."""
+    rec = loop.run.recording
+    take = rec.take_block_checked
+
+    def take_from_an_empty_pool(wait_s: float = 0.0):
+        while True:
+            while True:   # empty the pool ...
+                try:
+                    rec._free.get_nowait()
+                except queue.Empty:
+                    break
+            blk, spare = take(0.0)
+            if not spare:  # ... until no block the writer returns meanwhile slips in
+                return blk, spare
+
+    rec.take_block_checked = take_from_an_empty_pool
+    loop.rows.t0_ns = -(1 << 62)   # the block is due for handover now
 
 
 class MissedDeadlines(LockstepClock):
@@ -181,9 +196,9 @@ class MatrixDriver(InProcessDriver):
                 self.loop.post(self.sensor[5:], "injected")
             return s
         if self.sensor == "recorder":
-            run = self.loop.run
-            if run is not None and run.recording is not None:
-                drain(run.recording._free)   # pool empty: the writer is a whole pool behind
+            if not self._posted:
+                self._posted = True
+                run_dry(self.loop)
             return s
         if self.sensor in ("controller_raises", "overrun"):
             return s   # acted on by the controller / the clock
@@ -237,8 +252,6 @@ def measure(fault: Fault, tmp_path) -> FaultRecord:
     core = ServiceCore(cfg, driver_factory=driver_factory, controller_factory=controller_factory)
     if fault.sensor == "overrun":   # before the loop thread starts, which binds its clock
         core.loop.clock = MissedDeadlines(core.loop.clock.period_ns, lambda: core.loop.driver.faulty)
-    if fault.sensor == "recorder":  # a lockstep loop otherwise waits for its writer
-        core.loop.rows.wait_for_writer_s = 0.0
     core.start()
     try:
         core.handle("load", {"desired_acc_m_s2": burst(4.0, fault.amp_m_s2).tolist()})
