@@ -819,6 +819,17 @@ def _shutdown(children: list[Child], console: Console) -> None:
                  f"({time.monotonic() - t0:.1f} s)")
 
 
+def _final_displacement_m(rec_path: Path) -> float | None:
+    """The table's displacement in the recording's last row (None if it cannot be read)."""
+    from controller.service.recorder import read_recording
+
+    try:
+        disp_m = read_recording(rec_path)["disp_m"]
+    except (OSError, KeyError, ValueError):
+        return None
+    return float(disp_m[-1]) if len(disp_m) else None
+
+
 def _report(result: dict, run_dir: Path, console: Console, t_start: float) -> int:
     from controller.report import write_report
 
@@ -850,6 +861,11 @@ def _report(result: dict, run_dir: Path, console: Console, t_start: float) -> in
                                               "its final level)"))
     console.line(f"  peak displacement     {1000 * m['peak_disp_m']:.1f} mm, peak valve command "
                  f"{m['peak_valve_cmd_v']:.2f} V")
+    final_disp_m = _final_displacement_m(rec_path)
+    if final_disp_m is not None:
+        # The live line stops at the end of the motion; the return to centre follows it.
+        console.line(f"  table at the end      {1000 * final_disp_m:+.2f} mm from centre "
+                     "(last recorded sample, after the return to centre)")
     console.line(f"  report                {out / 'report.md'}")
     console.line(f"  figures               {', '.join(pngs)}")
     console.line(f"  recording             {rec_path}")

@@ -158,6 +158,8 @@ def test_demo_default_motion_end_to_end(run_demo, tmp_path):
 
     nrms = float(_field(out, "NRMS (time domain)").split()[0])
     assert math.isfinite(nrms) and 0.0 < nrms < 30.0
+    # The run ends with the return to centre (the motion itself leaves the table ~69 mm off).
+    assert abs(float(_field(out, "table at the end").split()[0])) < 1.0
     for label in ("frequency error", "peak error", "convergence time"):
         _field(out, label)
     report = Path(_field(out, "report"))
