@@ -20,7 +20,7 @@ def take(out: Path) -> list[Path]:
 
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="shaketable-shots-") as tmp:
-        svc = H.start_service(Path(tmp), {"loop": {"clock": "timer", "max_consecutive_overruns": 100000}})
+        svc = H.start_service(Path(tmp), {"loop": {"clock": "timer"}})
         con = H.start_console(Path(tmp), svc)
         try:
             with H.launch_chromium((1500, 1050)) as page:
