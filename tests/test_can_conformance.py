@@ -15,22 +15,9 @@ import pytest
 from drivers import DriverIOError, DriverOpenError
 from drivers.canopen import protocol as P
 from plant_sim.sdo_server import ABORT_GENERAL, SdoAbort
-from test_can_master import SimThread
+from test_can_master import make_sim  # noqa: F401  (the simulator fixture, shared)
 
 S = P.ValveState
-
-
-@pytest.fixture
-def sim():
-    made = []
-
-    def make(*a, **kw):
-        s = SimThread(*a, **kw)
-        made.append(s)
-        return s
-    yield make
-    for s in made:
-        s.close()
 
 
 @pytest.fixture
@@ -49,8 +36,8 @@ def opened(s, made, **kw):
 
 
 @pytest.mark.parametrize("power_on", [S.INIT, S.FAULT_INIT, S.FAULT_DISABLED, S.FAULT_HOLD, S.FAULT_REACTION])
-def test_open_brings_the_valve_to_disabled_from_any_power_on_state(sim, drivers_, power_on):
-    s = sim()
+def test_open_brings_the_valve_to_disabled_from_any_power_on_state(make_sim, drivers_, power_on):
+    s = make_sim()
     s.sim.valve.state = power_on
     s.sim.valve._fault_from = S.HOLD
     d = opened(s, drivers_)
@@ -60,15 +47,15 @@ def test_open_brings_the_valve_to_disabled_from_any_power_on_state(sim, drivers_
     assert d.read(0.5).is_valid() and s.sim.valve.state is S.ACTIVE
 
 
-def test_local_control_is_refused_at_start(sim, drivers_):
-    s = sim()
+def test_local_control_is_refused_at_start(make_sim, drivers_):
+    s = make_sim()
     s.sim.valve.store.values[(P.OD_LOCAL, 0)] = 1
     with pytest.raises(DriverOpenError, match=r"CAN node 1 \(valve\) is in local control \(0x604F = 1\)"):
         opened(s, drivers_)
 
 
-def test_local_control_while_running_is_a_clear_io_error(sim, drivers_):
-    s = sim()
+def test_local_control_while_running_is_a_clear_io_error(make_sim, drivers_):
+    s = make_sim()
     d = opened(s, drivers_)
     d.enable()
     for _ in range(3):
@@ -80,8 +67,8 @@ def test_local_control_while_running_is_a_clear_io_error(sim, drivers_):
     assert d.health()["valve_local"] is True
 
 
-def test_device_and_control_mode_are_checked_and_set_at_start(sim, drivers_):
-    s = sim()
+def test_device_and_control_mode_are_checked_and_set_at_start(make_sim, drivers_):
+    s = make_sim()
     store = s.sim.valve.store
     store.values[(P.OD_DEVICE_MODE, 0)] = 2       # setpoint from the analog input
     store.values[(P.OD_CONTROL_MODE, 0)] = 1      # open-loop spool control
@@ -90,8 +77,8 @@ def test_device_and_control_mode_are_checked_and_set_at_start(sim, drivers_):
     assert store.values[(P.OD_CONTROL_MODE, 0)] == P.CONTROL_MODE_SPOOL_POSITION
 
 
-def test_a_valve_refusing_the_control_mode_is_an_open_error_naming_it(sim, drivers_):
-    s = sim()
+def test_a_valve_refusing_the_control_mode_is_an_open_error_naming_it(make_sim, drivers_):
+    s = make_sim()
     store = s.sim.valve.store
     store.values[(P.OD_CONTROL_MODE, 0)] = 1
 
@@ -107,8 +94,8 @@ def test_a_valve_refusing_the_control_mode_is_an_open_error_naming_it(sim, drive
     (lambda r: bytes([0x4F]) + r[1:], r"CAN node 3 \(accel\).*0x1018.2"),                     # 1 byte for a UINT32
     (lambda r: bytes([0x43]) + bytes(r[1:3]) + b"\x09" + r[4:], r"CAN node 3 \(accel\).*0x1018.2"),  # another sub-index
 ])
-def test_malformed_sdo_answers_at_start_are_open_errors_naming_node_and_object(sim, drivers_, mangle, match):
-    s = sim()
+def test_malformed_sdo_answers_at_start_are_open_errors_naming_node_and_object(make_sim, drivers_, mangle, match):
+    s = make_sim()
     node = s.sim.accel
     handle = node.sdo.handle
 
@@ -123,10 +110,10 @@ def test_malformed_sdo_answers_at_start_are_open_errors_naming_node_and_object(s
     assert not d.is_open
 
 
-def test_one_stray_frame_is_a_warning_not_a_fault(sim, drivers_):
+def test_one_stray_frame_is_a_warning_not_a_fault(make_sim, drivers_):
     """A wrong-length frame on the valve's RPDO COB-ID makes the valve send EMCY 0x8210; the
     master logs it and goes on."""
-    s = sim()
+    s = make_sim()
     d = opened(s, drivers_)
     d.enable()
     spy = can.Bus(interface="virtual", channel=s.channel)
@@ -146,8 +133,8 @@ def test_one_stray_frame_is_a_warning_not_a_fault(sim, drivers_):
     assert h["valve_state"] == "ACTIVE"
 
 
-def test_a_running_fault_is_shown_with_its_reason_and_reset_by_disable(sim, drivers_):
-    s = sim()
+def test_a_running_fault_is_shown_with_its_reason_and_reset_by_disable(make_sim, drivers_):
+    s = make_sim()
     d = opened(s, drivers_)
     net = canopen.Network(can.Bus(interface="virtual", channel=s.channel))
     net.connect()
@@ -178,8 +165,8 @@ def test_a_running_fault_is_shown_with_its_reason_and_reset_by_disable(sim, driv
         net.disconnect()
 
 
-def test_sync_counter_and_cycle_period_follow_cia301(sim, drivers_):
-    s = sim()
+def test_sync_counter_and_cycle_period_follow_cia301(make_sim, drivers_):
+    s = make_sim()
     d = opened(s, drivers_)
     for node in (s.sim.valve, s.sim.lvdt, s.sim.accel):
         assert node.store.values[(0x1019, 0)] == 240
@@ -194,8 +181,8 @@ def test_sync_counter_and_cycle_period_follow_cia301(sim, drivers_):
     assert d.read(0.5).is_valid()
 
 
-def test_hydraulics_off_and_on_over_can(sim, drivers_):
-    s = sim()
+def test_hydraulics_off_and_on_over_can(make_sim, drivers_):
+    s = make_sim()
     d = opened(s, drivers_)
     d.read(0.5)
     assert s.sim.supply_on and d.health()["hydraulics"] == "on"
@@ -207,8 +194,8 @@ def test_hydraulics_off_and_on_over_can(sim, drivers_):
     assert s.sim.supply_on and s.sim.dio.output == P.DO_HYDRAULICS_ON
 
 
-def test_no_hydraulics_node_means_hydraulics_off_is_refused(sim, drivers_):
-    s = sim(dio_node_id=0)
+def test_no_hydraulics_node_means_hydraulics_off_is_refused(make_sim, drivers_):
+    s = make_sim(dio_node_id=0)
     d = opened(s, drivers_, hydraulics_node_id=0)
     with pytest.raises(DriverIOError, match="no hydraulics-off output"):
         d.set_hydraulics(False)
@@ -216,9 +203,9 @@ def test_no_hydraulics_node_means_hydraulics_off_is_refused(sim, drivers_):
 
 @pytest.mark.parametrize("mode,reported", [("enable", ["FAULT_REACTION", "FAULT_HOLD"]),
                                            ("disable", ["FAULT_REACTION", "FAULT_DISABLED"])])
-def test_a_fault_seen_only_in_the_status_word_is_a_fault_and_reset(sim, drivers_, mode, reported):
+def test_a_fault_seen_only_in_the_status_word_is_a_fault_and_reset(make_sim, drivers_, mode, reported):
     """No EMCY: the status word alone (0x0007, 0x0003, 0x0001) must stop the master."""
-    s = sim()
+    s = make_sim()
     d = opened(s, drivers_)
     getattr(d, mode)()
     for _ in range(3):
