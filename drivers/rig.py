@@ -24,8 +24,7 @@ Off the real-time path: loaded once, at start-up.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Mapping
@@ -124,49 +123,12 @@ _MAY_BE_ZERO = frozenset({"centring_stiffness_n_m", "vendor_id", "lvdt_offset_v"
 _MAY_BE_NEGATIVE = frozenset({"lvdt_offset_v", "accel_offset_v", "dp_offset_v"})
 
 
-def _value(where: str, kind: str, v: Any) -> Any:
-    if kind == "str":
-        if not isinstance(v, str) or not v:
-            raise RigError(f"{where} must be a non-empty string")
-        return v
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise RigError(f"{where} must be a number, got {type(v).__name__}")
-    if kind == "int":
-        if int(v) != v:
-            raise RigError(f"{where} must be an integer, got {v}")
-        return int(v)
-    v = float(v)
-    if not math.isfinite(v):
-        raise RigError(f"{where} must be finite, got {v}")
-    return v
-
-
 def parse_rig(data: Mapping[str, Any], origin: str = "<dict>") -> Rig:
     """Validate a parsed rig TOML mapping into a :class:`Rig`; errors name the file and key."""
-    if not isinstance(data, Mapping):
-        raise RigError(f"{origin}: the rig file must be a table")
-    unknown = set(data) - set(_SECTIONS)
-    if unknown:
-        raise RigError(f"{origin}: unknown section(s) {sorted(unknown)} (known: {', '.join(_SECTIONS)})")
-    built = {}
-    for name, cls in _SECTIONS.items():
-        sec = data.get(name)
-        if not isinstance(sec, Mapping):
-            raise RigError(f"{origin}: missing section [{name}]")
-        keys = {f.name: f.type for f in fields(cls)}
-        extra = set(sec) - set(keys)
-        if extra:
-            raise RigError(f"{origin}: [{name}] unknown key(s) {sorted(extra)}")
-        kwargs = {}
-        for key, kind in keys.items():
-            where = f"{origin}: {name}.{key}"
-            if key not in sec:
-                raise RigError(f"{where} is missing")
-            v = _value(where, kind, sec[key])
-            if kind != "str" and key not in _MAY_BE_NEGATIVE and (v < 0 or (v == 0 and key not in _MAY_BE_ZERO)):
-                raise RigError(f"{where} must be {'>= 0' if key in _MAY_BE_ZERO else '> 0'}, got {v}")
-            kwargs[key] = v
-        built[name] = cls(**kwargs)
+    from plant_sim.params import parse_valued_sections  # the shared validator, not the plant's values
+
+    built = parse_valued_sections(data, _SECTIONS, origin, may_be_zero=_MAY_BE_ZERO,
+                                  may_be_negative=_MAY_BE_NEGATIVE, error=RigError)
     rig = Rig(**built, origin=origin)
     _cross_checks(rig)
     return rig

@@ -114,13 +114,13 @@ _MAY_BE_ZERO = frozenset({"lvdt_noise_m", "accel_noise_m_s2", "dp_noise_pa", "de
                           "linear_orifice"})
 
 
-def _entry_value(where: str, entry: Any) -> Any:
+def _entry_value(where: str, entry: Any, error: type[Exception] = ParamsError) -> Any:
     if isinstance(entry, Mapping):
         unknown = set(entry) - {"value", "unit", "source", "why"}
         if unknown:
-            raise ParamsError(f"{where}: unknown field(s) {sorted(unknown)}")
+            raise error(f"{where}: unknown field(s) {sorted(unknown)}")
         if "value" not in entry:
-            raise ParamsError(f"{where}: missing 'value'")
+            raise error(f"{where}: missing 'value'")
         return entry["value"]
     return entry
 
@@ -128,27 +128,31 @@ def _entry_value(where: str, entry: Any) -> Any:
 def parse_valued_sections(data: Mapping[str, Any], sections: Mapping[str, type], origin: str,
                           may_be_zero: frozenset[str] = frozenset(),
                           may_be_negative: frozenset[str] = frozenset(),
-                          optional_sections: frozenset[str] = frozenset()) -> dict[str, Any]:
+                          optional_sections: frozenset[str] = frozenset(),
+                          error: type[Exception] = ParamsError) -> dict[str, Any]:
     """Validate ``{section: {key: value | {value, unit, source, why}}}`` into dataclasses.
 
-    Shared by the plant and controller parameter files.  Every error names the file and the
-    key.  Values must be finite numbers; they must be > 0 unless the key is in
-    ``may_be_zero`` (>= 0) or ``may_be_negative`` (any sign).
+    Shared by the plant, controller and rig files.  Every error names the file and the key
+    and is raised as ``error``.  Fields typed ``str`` take a non-empty string; every other
+    value must be a finite number, > 0 unless the key is in ``may_be_zero`` (>= 0) or
+    ``may_be_negative`` (any sign).
     """
+    if not isinstance(data, Mapping):
+        raise error(f"{origin}: the file must be a table")
     unknown = set(data) - set(sections)
     if unknown:
-        raise ParamsError(f"{origin}: unknown section(s) {sorted(unknown)}")
+        raise error(f"{origin}: unknown section(s) {sorted(unknown)} (known: {', '.join(sections)})")
     built: dict[str, Any] = {}
     for name, cls in sections.items():
         sec = data.get(name)
         if sec is None and name in optional_sections:
             continue
         if not isinstance(sec, Mapping):
-            raise ParamsError(f"{origin}: missing section [{name}]")
+            raise error(f"{origin}: missing section [{name}]")
         expected = {f.name: f for f in fields(cls)}
         extra = set(sec) - set(expected)
         if extra:
-            raise ParamsError(f"{origin}: [{name}] unknown key(s) {sorted(extra)}")
+            raise error(f"{origin}: [{name}] unknown key(s) {sorted(extra)}")
         kwargs = {}
         for key, f in expected.items():
             where = f"{origin}: {name}.{key}"
@@ -156,20 +160,25 @@ def parse_valued_sections(data: Mapping[str, Any], sections: Mapping[str, type],
                 if f.default is not dataclasses.MISSING:
                     kwargs[key] = f.default
                     continue
-                raise ParamsError(f"{where} is missing")
-            v = _entry_value(where, sec[key])
+                raise error(f"{where} is missing")
+            v = _entry_value(where, sec[key], error)
+            if f.type in ("str", str):
+                if not isinstance(v, str) or not v:
+                    raise error(f"{where} must be a non-empty string")
+                kwargs[key] = v
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise ParamsError(f"{where} must be a number, got {type(v).__name__}")
+                raise error(f"{where} must be a number, got {type(v).__name__}")
             if f.type in ("int", int):
                 if int(v) != v:
-                    raise ParamsError(f"{where} must be an integer, got {v}")
+                    raise error(f"{where} must be an integer, got {v}")
                 v = int(v)
             else:
                 v = float(v)
             if not math.isfinite(v):
-                raise ParamsError(f"{where} must be finite, got {v}")
+                raise error(f"{where} must be finite, got {v}")
             if key not in may_be_negative and (v < 0 or (v == 0 and key not in may_be_zero)):
-                raise ParamsError(f"{where} must be {'>= 0' if key in may_be_zero else '> 0'}, got {v}")
+                raise error(f"{where} must be {'>= 0' if key in may_be_zero else '> 0'}, got {v}")
             kwargs[key] = v
         built[name] = cls(**kwargs)
     return built
