@@ -99,11 +99,7 @@ class PlantParams:
 
     def with_changes(self, **sections: Mapping[str, Any]) -> "PlantParams":
         """Copy with some fields replaced, e.g. ``with_changes(valve={"delay_s": 0.0})``."""
-        out = {}
-        for f in fields(self):
-            sec = getattr(self, f.name)
-            out[f.name] = dataclasses.replace(sec, **sections.get(f.name, {}))
-        return PlantParams(**out)
+        return replace_sections(self, sections)
 
 
 _SECTION_TYPES = {"hydraulics": Hydraulics, "valve": Valve, "table": Table,
@@ -112,6 +108,13 @@ _SECTION_TYPES = {"hydraulics": Hydraulics, "valve": Valve, "table": Table,
 _MAY_BE_ZERO = frozenset({"lvdt_noise_m", "accel_noise_m_s2", "dp_noise_pa", "delay_s", "leakage_m3_s_pa",
                           "null_flow_pressure_m3_s_pa", "centring_stiffness_n_m", "damping_ratio",
                           "linear_orifice"})
+
+
+def replace_sections(params: Any, sections: Mapping[str, Mapping[str, Any]]) -> Any:
+    """A copy of a dataclass of section dataclasses with the given fields of each section
+    replaced (``{section: {field: value}}``); the sections not named are kept as they are."""
+    return type(params)(**{f.name: dataclasses.replace(getattr(params, f.name), **sections.get(f.name, {}))
+                           for f in fields(params)})
 
 
 def _entry_value(where: str, entry: Any, error: type[Exception] = ParamsError) -> Any:

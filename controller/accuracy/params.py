@@ -7,11 +7,10 @@ dataclasses, with the error naming the file and the key (shared validator of
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-from plant_sim.params import ParamsError, parse_valued_sections, read_toml
+from plant_sim.params import ParamsError, parse_valued_sections, read_toml, replace_sections
 
 ACCURACY_PATH = Path(__file__).with_name("params.toml")
 
@@ -70,8 +69,7 @@ class AccuracyParams:
 
     def with_changes(self, **sections) -> "AccuracyParams":
         """Copy with fields replaced, e.g. ``with_changes(iteration={"alpha": 0.5})``."""
-        return AccuracyParams(**{f.name: dataclasses.replace(getattr(self, f.name), **sections.get(f.name, {}))
-                                 for f in dataclasses.fields(self)})
+        return replace_sections(self, sections)
 
 
 _SECTIONS = {"identification": IdentifyParams, "inverse": InverseParams, "iteration": IterationParams,
