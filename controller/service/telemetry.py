@@ -75,7 +75,7 @@ class TelemetryFrame:
                 "signals": sig, "ref_scale": self.ref_scale, "velocity_m_s": self.velocity_m_s,
                 "safety_flags": cause_names(self.safety_flags),
                 "safety_latched": cause_names(self.safety_latched),
-                "overruns": self.overruns, "cycle": self.cycle}
+                "overruns": self.overruns, "loop_cycle": self.cycle}
 
 
 class TelemetryChannel:

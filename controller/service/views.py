@@ -6,7 +6,7 @@ with the supervisor's ``cycle``); this module turns them into the operator proto
 * every number is finite or nil: NaN and infinities become ``None`` (JSON ``null``), so
   telemetry, replies and the JSON log lines are valid JSON for any console;
 * the three counters keep three names: ``loop_cycle`` (cycles of the control loop since the
-  service started: telemetry, events; the loop's own frames call it ``cycle``), ``supervisor_cycle`` (checks of the supervisor since it
+  service started: telemetry, events), ``supervisor_cycle`` (checks of the supervisor since it
   was built at start-up or the last ``load``: trips) and ``cycle`` (the recording's channel,
   cycles since the start of the run).
 
@@ -55,11 +55,9 @@ def event_view(ev: dict) -> dict:
 
 
 def telemetry_view(message: dict) -> dict:
-    """A telemetry frame's message (``TelemetryFrame.to_message``) as the protocol names it."""
-    out = dict(message)
-    if "cycle" in out:
-        out["loop_cycle"] = out.pop("cycle")
-    return finite(out)
+    """A telemetry frame's message (``TelemetryFrame.to_message``, already in the protocol's
+    names) with every non-finite number as None."""
+    return finite(message)
 
 
 def console_block(core: Any, health: dict) -> dict[str, Any]:
