@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from controller.recentre import recentre_for
-from controller.service.lifecycle import MOVING, IllegalTransition, State, check_command
+from controller.service.lifecycle import (MOVING, IllegalTransition, State, check_command,
+                                          command_transitions)
 from controller.service.recorder import Recording
 from controller.service.supervisor import Cause, Supervisor, cause_names
 from drivers.base import Driver
@@ -109,7 +110,7 @@ class RequestHandling:
     def _dispatch(self, req: Request) -> Any:
         op = req.op
         state = self.lifecycle.state
-        if op in ("arm", "disarm", "start", "stop", "reset"):
+        if op in command_transitions():  # the operator commands that move the lifecycle
             check_command(state, op)
         if op == "arm":
             if not self._try_open_driver():
