@@ -14,6 +14,8 @@ simulator in its own process on the loopback CAN transport.
 from __future__ import annotations
 
 import json
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -155,7 +157,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_rest(bus_server, tmp_path):
+def _kill_mid_run(bus_server, tmp_path, kill_loop_too: bool) -> int:
+    """Run a pulse on `shaketable serve` over CAN, kill the service with SIGKILL mid-run (and
+    its loop process too, with ``kill_loop_too``: the control PC is gone); the loop's pid."""
     cmd_port, tel_port = _free_port(), _free_port()
     cfg = tmp_path / "serve.toml"
     table = ", ".join(f"{k} = {json.dumps(v)}" for k, v in can_table(bus_server.url).items())
@@ -171,22 +175,63 @@ def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_r
         command_endpoint = "tcp://127.0.0.1:{cmd_port}"
         telemetry_endpoint = "tcp://127.0.0.1:{tel_port}"
     """))
-    with HilProcess(bus_server.url, seed=6) as sim:
-        serve = subprocess.Popen([sys.executable, "-m", "controller.cli", "serve", "--config", str(cfg)],
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    serve = subprocess.Popen([sys.executable, "-m", "controller.cli", "serve", "--config", str(cfg)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    loop_pid = 0
+    try:
+        with OperatorClient(f"tcp://127.0.0.1:{cmd_port}", timeout_s=20.0, retries=2) as c:
+            c.check("load", desired_acc_m_s2=pulse(7000, peak_m_s2=1.0), name="pulse",
+                    controller="mrac+tvc")
+            c.check("arm")
+            c.check("start")
+            deadline = time.monotonic() + 60
+            while (st := c.check("status")).get("driver", {}).get("sync_sent", 0) < 2000:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+            loop_pid = st["loop_pid"]
+            assert st["isolation"] == "process" and loop_pid != serve.pid
+    finally:
+        if kill_loop_too and loop_pid:
+            os.kill(loop_pid, signal.SIGKILL)
+        serve.kill()
+        serve.wait(10)
+    return loop_pid
+
+
+def _gone(pid: int, within_s: float) -> bool:
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
         try:
-            with OperatorClient(f"tcp://127.0.0.1:{cmd_port}", timeout_s=20.0, retries=2) as c:
-                c.check("load", desired_acc_m_s2=pulse(7000, peak_m_s2=1.0), name="pulse",
-                        controller="mrac+tvc")
-                c.check("arm")
-                c.check("start")
-                deadline = time.monotonic() + 60
-                while c.check("status").get("driver", {}).get("sync_sent", 0) < 2000:
-                    assert time.monotonic() < deadline
-                    time.sleep(0.05)
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_killing_the_service_mid_run_lets_its_loop_process_stop_the_table_in_order(bus_server, tmp_path):
+    # The loop process sees its service gone (end of the request pipe) and does what a
+    # shutdown does: valve safe, run ended, driver closed, exit; it never drives on alone.
+    with HilProcess(bus_server.url, seed=7):
+        loop_pid = _kill_mid_run(bus_server, tmp_path, kill_loop_too=False)
+        assert _gone(loop_pid, 10.0), "the loop process outlived its service"
+        net = canopen.Network(open_bus("remote", bus_server.url))
+        net.connect()
+        try:
+            valve = net.add_node(1, str(P.EDS_VALVE))
+            assert valve.sdo[0x6041].raw != P.ValveState.ACTIVE.status_word
+            time.sleep(1.0)
+            vel = [valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw for _ in range(5)]
+            assert max(abs(v) for v in vel) < 2000        # < 2 mm/s: the table is at rest
         finally:
-            serve.kill()
-            serve.wait(10)
+            net.disconnect()
+
+
+def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_rest(bus_server, tmp_path):
+    # Both processes gone at once (the control PC died): the valve's own heartbeat consumer
+    # (CiA 301) notices and takes the fault reaction.
+    with HilProcess(bus_server.url, seed=6) as sim:
+        _kill_mid_run(bus_server, tmp_path, kill_loop_too=True)
         net = canopen.Network(open_bus("remote", bus_server.url))
         net.connect()
         try:

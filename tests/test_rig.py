@@ -170,7 +170,7 @@ def test_a_rig_that_differs_from_the_plant_is_honoured(tmp_path):
     path = rig_file(tmp_path, **MISMATCH)
     base = {"loop": {"clock": "lockstep"}, "rig": {"path": str(path)},
             "recording": {"dir": str(tmp_path / "runs"), "post_trip_s": 0.2}}
-    core = ServiceCore(C.parse_config(base)).start()
+    core = ServiceCore(C.parse_config(base), isolation="thread").start()
     try:
         assert core.limits.stroke_m == 0.06 and core.limits.velocity_limit_m_s == 0.8
         assert core.driver.plant.params.table.stroke_m == 0.25         # the plant's truth
@@ -195,7 +195,8 @@ def test_a_rig_that_differs_from_the_plant_is_honoured(tmp_path):
     assert heavy_am[1, 2] == pytest.approx(nominal_am[1, 2] * 6000.0 / 7000.0)  # k_s / m_t
     assert not np.array_equal(ctrl._c, build_controller("mrac+tvc", 1e-3)._c)
 
-    core = ServiceCore(C.parse_config({**base, "controller": {"check_feasibility": False}})).start()
+    core = ServiceCore(C.parse_config({**base, "controller": {"check_feasibility": False}}),
+                       isolation="thread").start()
     try:
         assert_stroke_interlock_at_the_rigs_stroke(core)
         assert abs(core.driver.plant.x[D_T]) < 0.06

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import math
 import os
-import queue
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -84,9 +83,8 @@ FAULTS = (
     Fault("operator console silent", "`heartbeat_lost` posted to the loop as the dispatcher "
           "does after `operator.heartbeat_timeout_s` of wall time (not included)", "heartbeat",
           sensor="post:heartbeat_lost"),
-    Fault("recorder backlog", "the recording's block pool is empty from the onset on (the "
-          "writer a whole pool behind), a block handover due at the onset", "recorder",
-          sensor="recorder"),
+    Fault("recorder backlog", "the recording ring looks full to the loop from the onset on for "
+          "50 cycles (its reader a whole ring behind)", "recorder", sensor="recorder"),
     Fault("controller runaway", "constant +3 V valve command", "stroke", valve_cmd_v=3.0),
     Fault("overspeed", "constant +4 V valve command (1.8 m/s)", "velocity", valve_cmd_v=4.0),
     Fault("acceleration over the limit", "the motion's 5 m/s^2 peak against a 4 m/s^2 limit",
@@ -106,25 +104,21 @@ AT_ONSET = {"nan_disp", "invalid_acc", "dp_full_scale", "stuck_disp", "stuck_acc
 
 
 def run_dry(loop) -> None:
-    """From now on the recording's block pool is empty whenever the loop takes a block (the
-    writer a whole pool behind), and the loop takes one this cycle: it hands its block over
-    by wall time too, which must not decide the onset."""
-    rec = loop.run.recording
-    take = rec.take_block_checked
+    """From now on the recording ring looks full to the loop for 50 cycles (the dispatcher a
+    whole ring behind), and the loop does not wait for room as simulated time otherwise may."""
+    rows = loop.rows
+    ring = rows.ring
+    real = ring.claim_quiet
+    left = {"n": 50}
 
-    def take_from_an_empty_pool(wait_s: float = 0.0):
-        while True:
-            while True:   # empty the pool ...
-                try:
-                    rec._free.get_nowait()
-                except queue.Empty:
-                    break
-            blk, spare = take(0.0)
-            if not spare:  # ... until no block the writer returns meanwhile slips in
-                return blk, spare
+    def full_for_a_while():
+        if left["n"] > 0:
+            left["n"] -= 1
+            return -1
+        return real()
 
-    rec.take_block_checked = take_from_an_empty_pool
-    loop.rows.t0_ns = -(1 << 62)   # the block is due for handover now
+    rows.wait_for_writer_s = 0.0
+    ring.claim_quiet = full_for_a_while
 
 
 class MissedDeadlines(LockstepClock):
@@ -249,7 +243,8 @@ def measure(fault: Fault, tmp_path) -> FaultRecord:
     cfg = parse_config({"loop": {"clock": "lockstep", "rate_hz": RATE_HZ},
                         "recording": {"dir": str(tmp_path / "runs"), "post_trip_s": 3.0},
                         "safety": fault.safety})
-    core = ServiceCore(cfg, driver_factory=driver_factory, controller_factory=controller_factory)
+    core = ServiceCore(cfg, driver_factory=driver_factory, controller_factory=controller_factory,
+                       isolation="thread")
     if fault.sensor == "overrun":   # before the loop thread starts, which binds its clock
         core.loop.clock = MissedDeadlines(core.loop.clock.period_ns, lambda: core.loop.driver.faulty)
     core.start()

@@ -146,7 +146,7 @@ def test_an_interlock_unloads_the_supply_and_status_shows_it(tmp_path):
         return drivers[-1]
 
     cfg = parse_config({"loop": {"clock": "lockstep"}, "recording": {"dir": str(tmp_path)}})
-    core = ServiceCore(cfg, driver_factory=factory).start()
+    core = ServiceCore(cfg, driver_factory=factory, isolation="thread").start()
     try:
         assert core.status()["hydraulics"]["output"] == "on"
         t = np.arange(2000) / 1000.0

@@ -64,8 +64,8 @@ def run_to_end(core: ServiceCore, desired: np.ndarray, **load) -> dict:
 def wait_progress(core: ServiceCore, k: int, timeout_s: float = 30.0) -> None:
     deadline = time.monotonic() + timeout_s
     while True:
-        run = core.loop.run
-        if run is not None and run.controller.k >= k:
+        run = core.status()["run"]
+        if run is not None and run["k"] >= k:
             return
         assert time.monotonic() < deadline, "run made no progress"
         time.sleep(0.001)
@@ -96,7 +96,7 @@ def test_a_run_records_every_channel_with_units_and_provenance(make_core):
         assert rec[name].size == rec["t_s"].size, name
         assert rec["units"][name] == unit, name
     assert rec["units"]["acc_m_s2"] == "m/s^2" and rec["units"]["valve_cmd_v"] == "V"
-    assert set(rec["signals"]) == set(core.loop.supervisor and rec["attrs"]["signal_names"])
+    assert set(rec["signals"]) == set(rec["attrs"]["signal_names"])
     for gain, unit in (("ku", "1"), ("kp_disp_1_s2", "1/s^2"), ("kp_vel_1_s", "1/s")):
         assert rec["units"][f"signals/{gain}"] == unit
     assert np.ptp(rec["signals"]["ku"][:n]) > 0, "the adaptive gain K_u must adapt"
@@ -116,7 +116,7 @@ def test_a_run_records_every_channel_with_units_and_provenance(make_core):
     assert states[int(rec["state"][0])] == "RUNNING" and states[int(rec["state"][-1])] == "STOPPING"
     assert {e["event"] for e in rec["events"]} >= {"run_started", "state_changed", "run_ended"}
     assert np.all(rec["valve_mode"][:n] == a["valve_mode_codes"]["active"])
-    assert core.driver.mode.value == "hold" and core.state is State.ARMED
+    assert core.status()["valve_mode"] == "hold" and core.state is State.ARMED
 
 
 def test_refused_commands_change_nothing(make_core, logs):
@@ -196,7 +196,7 @@ def test_graceful_stop_ramps_the_reference_then_holds(make_core):
     # the reference given to the controller is the motion times the ramp
     k = np.flatnonzero(stopping)
     np.testing.assert_allclose(rec["desired_acc_m_s2"][k], rec["motion"]["desired_acc_m_s2"][k] * ramp)
-    assert core.state is State.ARMED and core.driver.mode.value == "hold"
+    assert core.state is State.ARMED and core.status()["valve_mode"] == "hold"
 
 
 def test_status_reports_timing_and_safety(make_core):

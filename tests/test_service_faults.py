@@ -83,7 +83,7 @@ def rig(tmp_path, logs):
             drivers.append(d)
             return d
 
-        core = ServiceCore(parse_config(data), driver_factory=factory,
+        core = ServiceCore(parse_config(data), driver_factory=factory, isolation="thread",
                            controller_factory=controller_factory)
         core.drivers = drivers
         made.append(core)
@@ -339,7 +339,7 @@ def test_a_tripping_cycle_never_writes_its_command(tmp_path, logs, fault, how, c
 
     cfg = parse_config({"loop": {"clock": "lockstep"}, "safety": {"stale_timeout_s": 0.004},
                         "recording": {"dir": str(tmp_path), "post_trip_s": 0.1}})
-    core = ServiceCore(cfg, driver_factory=drivers, controller_factory=controllers).start()
+    core = ServiceCore(cfg, driver_factory=drivers, controller_factory=controllers, isolation="thread").start()
     try:
         result, _rec = run(core, burst(3.0))
     finally:

@@ -40,7 +40,10 @@ class SlowController:
         self._inner, self.stall_s, self.from_k, self.every = inner, stall_s, from_k, every
 
     def __getattr__(self, name):
-        return getattr(self._inner, name)
+        inner = self.__dict__.get("_inner")  # absent while unpickling (the loop's process)
+        if inner is None:
+            raise AttributeError(name)
+        return getattr(inner, name)
 
     def step(self, d, a, p, ref_scale=1.0):
         k = self._inner.k
@@ -193,7 +196,8 @@ def test_lockstep_time_is_frozen_until_start(tmp_path):
             core.handle("load", {"desired_acc_m_s2": burst(500)})
             core.handle("arm")
             time.sleep(0.2)
-            assert core.driver.plant.n_steps == 0 and core.loop.cycle == 0
+            st = core.status()  # the loop's own figures (it runs in its own process)
+            assert st["timing"]["cycles"] == 0 and st["sample"] is None
             assert core.state is State.ARMED
         finally:
             core.close()

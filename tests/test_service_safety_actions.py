@@ -84,7 +84,7 @@ def test_the_emergency_path_also_switches_the_hydraulics_off(tmp_path):
 
     cfg = parse_config({"loop": {"clock": "lockstep"}, "recording": {"dir": str(tmp_path)}})
     with structlog.testing.capture_logs():
-        core = ServiceCore(cfg, driver_factory=factory).start()
+        core = ServiceCore(cfg, driver_factory=factory, isolation="thread").start()
         try:
             core.handle("arm")
             drivers[-1].actions.clear()
@@ -94,20 +94,23 @@ def test_the_emergency_path_also_switches_the_hydraulics_off(tmp_path):
     assert drivers[-1].actions[:2] == ["hold", "hydraulics_off"]
 
 
-def test_a_writer_a_whole_pool_behind_stops_the_run_and_loses_no_row(tmp_path, monkeypatch):
+def test_a_reader_a_whole_ring_behind_stops_the_run_and_loses_no_row(tmp_path, monkeypatch):
     import numpy as np
 
-    from controller.service.recorder import Recording, read_recording
+    from controller.service.recorder import read_recording
+    from controller.service.rings import SpscRing
 
-    real = Recording.take_block_checked
+    # The recording ring looks full to the loop for 100 cycles from its 300th row on (the
+    # dispatcher a whole ring behind).  Patched before the loop process forks, so it holds
+    # there too.
+    real = SpscRing.claim_quiet
     calls = {"n": 0}
 
-    def behind_from_the_third(self, wait_s=0.0):
+    def full_for_a_while(self):
         calls["n"] += 1
-        blk, spare = real(self, 0.0)
-        return blk, spare and calls["n"] < 3
+        return -1 if 300 <= calls["n"] < 400 else real(self)
 
-    monkeypatch.setattr(Recording, "take_block_checked", behind_from_the_third)
+    monkeypatch.setattr(SpscRing, "claim_quiet", full_for_a_while)
     cfg = parse_config({"loop": {"clock": "timer", "sched_fifo_priority": 10,
                                  "max_consecutive_overruns": 10**6},
                         "safety": {"stop_ramp_s": 0.2,

@@ -112,7 +112,7 @@ def measure_loop(rate_hz: int, seconds: float, priority: int, controller: str, m
                 time.sleep(0.5)  # clients connected and polling before the measurement
             core.handle("start")
             timing = core.loop.timing
-            timing.clear()  # only RUNNING cycles count
+            core.loop.post("clear_timing").wait(5.0)  # only RUNNING cycles count
             time.sleep(seconds)
             # The loop keeps cycling while the rings are copied: cut them to the cycles all
             # of them hold (the window is longer than the run, so index i is cycle i in each).

@@ -107,8 +107,10 @@ class OperatorClient:
         self.client_id = client_id or f"c{uuid.uuid4().hex[:16]}"
         P.make_request_id(self.client_id, 0)   # validates the id's alphabet now, not at first call
         self._curve = _curve_keys(curve_secret_key_path, curve_server_key)
-        self._own_context = context is None
-        self._context = context if context is not None else zmq.Context()
+        # The process-wide context, never one of its own: a client nobody closed would
+        # otherwise leave a context whose collection (zmq_ctx_term) waits forever for its
+        # still-open socket.
+        self._context = context if context is not None else zmq.Context.instance()
         self._sock: zmq.Socket | None = None
         self._monitor: zmq.Socket | None = None
         self._seq = 0
@@ -144,10 +146,8 @@ class OperatorClient:
         return sub
 
     def close(self) -> None:
-        """Close the socket (linger 0) and end the context if the client made it."""
+        """Close the socket (linger 0)."""
         self._close_socket()
-        if self._own_context and not self._context.closed:
-            self._context.term()
 
     def __enter__(self) -> OperatorClient:
         return self
@@ -252,8 +252,7 @@ class TelemetrySubscriber:
         # seq counts every topic, so a jump means loss only when every topic is subscribed.
         self._counts_gaps = all(any(t.startswith(s) for s in self.topics) for t in P.TOPICS)
         self._curve = _curve if _curve is not None else _curve_keys(curve_secret_key_path, curve_server_key)
-        self._own_context = context is None
-        self._context = context if context is not None else zmq.Context()
+        self._context = context if context is not None else zmq.Context.instance()  # as above
         self._sock = self._context.socket(zmq.SUB)
         self._sock.linger = 0
         self._sock.maxmsgsize = P.MAX_TRANSPORT_BYTES
@@ -315,8 +314,6 @@ class TelemetrySubscriber:
 
     def close(self) -> None:
         self._sock.close(linger=0)
-        if self._own_context and not self._context.closed:
-            self._context.term()
 
     def __enter__(self) -> TelemetrySubscriber:
         return self

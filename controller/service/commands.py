@@ -156,7 +156,8 @@ COMMANDS: dict[str, Command] = {c.name: c for c in (
             idempotent=True, immediate=True),
     Command("status", "snapshot: state, loaded motion, run, timing, safety, valve, hydraulics, "
                       "limits, driver, start-up problems",
-            reply=("state", "uptime_s", "rate_hz", "clock", "loop_alive", "loop_crashed",
+            reply=("state", "uptime_s", "rate_hz", "clock", "isolation", "loop_pid",
+                   "loop_alive", "loop_crashed",
                    "loaded", "run", "last_run", "timing", "rt_warnings", "safety", "sample",
                    "valve_cmd_v", "ref_scale", "heartbeat_timeout_s", "specimen_mass_kg",
                    "driver", "valve_mode", "hydraulics", "limits", "ratings", "paths",

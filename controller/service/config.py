@@ -64,6 +64,10 @@ class LoopConfig:
     clock: str = _key("timer", "", "clock policy: `timer` (OS timer, absolute deadlines), "
                       "`driver` (read blocks until the next sample), `lockstep` (simulated "
                       "time, each read advances one period)", choices=CLOCK_POLICIES)
+    isolation: str = _key("process", "", "where the loop runs: `process` (its own process, "
+                          "forked at start; nothing else there takes the interpreter lock) or "
+                          "`thread` (a thread of the service: for test harnesses that reach into "
+                          "the driver object)", choices=("process", "thread"))
     spin_us: float = _key(100.0, "us", "timer policy: busy-wait this long before each deadline "
                           "instead of sleeping through it", ge=0.0, le=1000.0)
     sched_fifo_priority: int = _key(0, "", "SCHED_FIFO priority of the loop thread, 1..99; "

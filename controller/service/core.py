@@ -1,7 +1,7 @@
 """ServiceCore: the real-time controller service without its network front end.
 
-It owns the configuration, the driver, the controller, the safety supervisor, the loop
-thread and the recordings, and implements the operator commands behind one method,
+It owns the configuration, the driver, the controller, the safety supervisor, the control
+loop (in a process of its own, or a thread: ``[loop] isolation``) and the recordings, and implements the operator commands behind one method,
 :meth:`ServiceCore.handle`, which the ZeroMQ server (``controller.service.server``) calls::
 
     core = ServiceCore(load_config("service.toml"), on_event=srv.on_event,
@@ -45,6 +45,8 @@ from controller.service.lifecycle import MOVING, IllegalTransition, State, check
 from controller.service.clocks import ClockMismatch
 from controller.service.drives import prepare_drive
 from controller.service.loop import ControlLoop, Refused, Run, Swap
+from controller.service.loop_process import LoopProcess
+from controller.service.mailbox import RecordingTicket
 from controller.service.param_ranges import ParamError, apply_changes, params_dict, ranges_dict
 from controller.service.prepare import (Loaded, MotionRefused, build_driver,
                                         default_controller_factory, load_service_rig,
@@ -89,6 +91,8 @@ class ServiceCore:
         controller_factory: ``f(kind, dt_s, params=..., rig=...) -> Controller``;
             default ``controller.api.build_controller``.
         command_timeout_s: longest wait for the loop to apply a command.
+        isolation: ``"process"`` or ``"thread"``; default ``[loop] isolation``.  A test that
+            reaches into the driver object from its own thread needs ``"thread"``.
 
     Off the real-time path throughout.
     """
@@ -97,7 +101,7 @@ class ServiceCore:
                  on_telemetry: Callable[[dict], None] | None = None,
                  driver_factory: DriverFactory | None = None,
                  controller_factory: ControllerFactory | None = None,
-                 command_timeout_s: float = 5.0):
+                 command_timeout_s: float = 5.0, isolation: str | None = None):
         from controller.params import load_controller_params
         from plant_sim.params import load_plant_params
 
@@ -124,7 +128,10 @@ class ServiceCore:
         self.driver = self._driver_factory(config, self.plant_params, self.specimen_mass_kg)
         self.limits = safety_limits(config, self.rig, self.specimen_mass_kg)
         lc = config.loop
-        self.loop = ControlLoop(
+        self.isolation = isolation or lc.isolation
+        if self.isolation not in ("process", "thread"):
+            raise ConfigError("loop.isolation", f"unknown isolation {self.isolation!r}")
+        loop = ControlLoop(
             self.driver, Supervisor(self.limits), rate_hz=lc.rate_hz, clock=lc.clock,
             emit=self._dispatcher.outbox.put, spin_us=lc.spin_us, sched_fifo_priority=lc.sched_fifo_priority,
             cpu_affinity=lc.cpu_affinity, mlockall=lc.mlockall,
@@ -134,20 +141,23 @@ class ServiceCore:
             post_trip_s=config.recording.post_trip_s,
             interlock_action=config.safety.interlock_action,
             telemetry_rate_hz=config.operator.telemetry_rate_hz)
+        self.loop: Any = (LoopProcess(loop, self._dispatcher.outbox.put)
+                          if self.isolation == "process" else loop)
         self._check_clock(self.driver)
 
     # -- lifecycle of the service ---------------------------------------------------------------
     def start(self) -> "ServiceCore":
-        """Start the dispatcher and the loop thread (which opens the driver); what would make
-        ``arm`` or ``start`` fail later is logged now and kept for ``status``."""
+        """Start the loop (its process or thread opens the driver), then the dispatcher; what
+        would make ``arm`` or ``start`` fail later is logged now and kept for ``status``."""
         log.info("service_config", config=to_dict(self.config), origin=self.config.origin,
                  git_revision=self.git_revision, safety_limits=self.limits.as_dict())
         self._startup_problems = startup_problems(self.config)
         for problem in self._startup_problems:
             log.warning("startup_problem", problem=problem)
         self._started_mono = time.monotonic()
-        self._dispatcher.start()
+        # The loop process is forked before this side starts threads of its own.
         self.loop.start()
+        self._dispatcher.start()
         return self
 
     def close(self, timeout_s: float = 10.0) -> None:
@@ -158,7 +168,7 @@ class ServiceCore:
                 req.wait(timeout_s)
             except Exception:
                 self._emergency_valve_safe()
-            self.loop.thread.join(timeout_s)
+            self.loop.join(timeout_s)
         self._dispatcher.stop(timeout_s)
         log.info("service_stopped")
 
@@ -184,11 +194,13 @@ class ServiceCore:
     def uptime_s(self) -> float:
         return time.monotonic() - self._started_mono if self._started_mono else 0.0
 
-    def problems(self) -> list[str]:
-        """What stops the table from running now: start-up findings, the driver's open error."""
+    def problems(self, snapshot: dict | None = None) -> list[str]:
+        """What stops the table from running now: start-up findings, the driver's open error
+        (from ``snapshot``, the loop's, if the caller has one)."""
         out = list(self._startup_problems)
-        if self.loop.driver_open_error and self.loop.driver_open_error not in out:
-            out.append(f"driver: {self.loop.driver_open_error}")
+        err = (snapshot or self.loop.snapshot())["driver_open_error"]
+        if err and err not in out:
+            out.append(f"driver: {err}")
         return out
 
     def wait_for_state(self, states: State | tuple[State, ...], timeout_s: float = 10.0) -> State:
@@ -342,20 +354,28 @@ class ServiceCore:
             raise CommandError("illegal_transition", str(exc)) from None
         ld = self.loaded
         ctrl = self._new_controller(ld.kind, ld.desired_acc_m_s2)
-        run_id = f"run{next(self._run_ids):04d}"
+        serial = next(self._run_ids)
+        run_id = f"run{serial:04d}"
         rec = self._open_recording(ld, ctrl, run_id)
         meta = {"record": ld.name, "controller": ld.kind, "scale": ld.scale,
                 "mass_kg": ld.mass_kg, "n_samples": int(ld.desired_acc_m_s2.size),
                 "recording": str(rec.path) if rec else None}
-        run = Run(run_id, ctrl, np.asarray(ld.desired_acc_m_s2, float), rec, meta)
+        ticket = RecordingTicket(rec.path, serial) if rec is not None else None
+        run = Run(run_id, ctrl, np.asarray(ld.desired_acc_m_s2, float), ticket, meta, serial=serial)
+        d = self._dispatcher
+        d.run_ids[serial] = run_id
+        if rec is not None:
+            d.recordings[serial] = rec
+        self.loop.telemetry.new_run(serial, tuple(ctrl.SIGNALS))
         try:
             self._post("start", run)
         except CommandError:
+            d.recordings.pop(serial, None)
             if rec is not None:
                 rec.close(end_reason="not_started")
                 rec.path.unlink(missing_ok=True)
             raise
-        self._dispatcher.heartbeat_fired_for = None
+        d.heartbeat_fired_for = None
         return {"state": self.state.value, "run_id": run_id, "recording": meta["recording"]}
 
     def _cmd_get_params(self, args: dict) -> dict:
@@ -411,7 +431,16 @@ class ServiceCore:
 
     def _emergency_valve_safe(self) -> None:
         """Valve safe and hydraulics off from the caller's thread: only when the loop cannot
-        do it (the safety module's interlock action, the same the loop takes)."""
+        do it (the safety module's interlock action, the same the loop takes).  A loop
+        process that no longer answers is killed first, so that it cannot drive the valve
+        again; this side's driver then reaches the valve on its own (opened if need be)."""
+        if self.isolation == "process":
+            self.loop.kill()
+            try:
+                if not self.driver.is_open:
+                    self.driver.open()
+            except Exception as exc:  # noqa: BLE001 -- make_safe below still tries
+                log.error("emergency_driver_open_failed", message=str(exc))
         SafetyActions(self.config.safety.interlock_action,
                       lambda ev: log.error(ev["event"], message=ev["message"])
                       ).make_safe(self.driver)

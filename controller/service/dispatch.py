@@ -1,11 +1,15 @@
-"""The core's dispatcher thread: everything the loop emits, delivered off the loop.
+"""The core's dispatcher thread: everything the loop produces, delivered off the loop.
 
-The loop only puts items on a queue (``("telemetry", tuple)``, ``("event", dict)``,
-``("run_closed", run, event)``); this thread logs them (one line per state change, trip or
-run, never per cycle), closes finished recordings *before* announcing ``run_ended`` (so a
-console that opens the file on that event finds it complete), hands telemetry and events to
-the core's callbacks in their operator form (:mod:`~controller.service.views`), and watches
-the optional operator heartbeat.
+The loop puts events on a queue (``("event", dict, run_serial)``, ``("run_closed",
+run_serial, event)``; across a process boundary the loop process's reader thread puts them
+there) and writes telemetry frames and recording rows into shared rings.  This thread drains
+both rings every few milliseconds: rows go to the recording of their run's serial (the
+:class:`~controller.service.recorder.Recording` and its writer thread live here, never in
+the loop), frames to the telemetry callback.  It logs events (one line per state change, trip
+or run, never per cycle), writes them into the open recording, closes a finished recording
+*before* announcing ``run_ended`` (so a console that opens the file on that event finds it
+complete, every row in it), hands events to the core's callbacks in their operator form
+(:mod:`~controller.service.views`), and watches the optional operator heartbeat.
 
 Off the real-time path.
 """
@@ -21,6 +25,8 @@ import structlog
 
 from controller.service import views
 from controller.service.lifecycle import State
+from controller.service.loop_status import state_of
+from controller.service.recording_rows import split_rows
 
 log = structlog.get_logger("controller.service")
 
@@ -37,7 +43,12 @@ class Dispatcher:
         self.last_run: dict[str, Any] | None = None
         self.runs_finished = threading.Condition()
         self.n_runs_finished = 0
-        self.heartbeat_fired_for: str | None = None
+        self.heartbeat_fired_for: int | None = None
+        #: Open recordings by run serial (the core adds one at ``start``).
+        self.recordings: dict[int, Any] = {}
+        #: Run ids by serial (a run's end reported for a dead loop process carries none).
+        self.run_ids: dict[int, str] = {}
+        self.rows_unclaimed = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -59,28 +70,43 @@ class Dispatcher:
         get = self.outbox.get
         while True:
             try:
-                item = get(timeout=0.05)
+                item = get(timeout=0.01)
             except queue.Empty:
+                item = None
                 if self._stop.is_set():
+                    self._drain()
                     return
-                self._check_heartbeat()
-                continue
             try:
-                kind = item[0]
-                if kind == "telemetry":
-                    frames = self.core.loop.telemetry.frames()  # typed frames from the loop's ring
-                    cb = self.core.on_telemetry
-                    if cb is not None:
-                        for frame in frames:
-                            cb(views.telemetry_view(frame.to_message()))
-                elif kind == "event":
-                    self._log_event(item[1])
-                    self.publish_event(item[1])
-                elif kind == "run_closed":
-                    self._close_run(item[1], item[2])
+                self._drain()
+                if item is not None:
+                    kind = item[0]
+                    if kind == "event":
+                        rec = self.recordings.get(item[2])
+                        if rec is not None:
+                            rec.event(item[1])
+                        self._log_event(item[1])
+                        self.publish_event(item[1])
+                    elif kind == "run_closed":
+                        self._close_run(item[1], item[2])
             except Exception:  # a callback bug must not stop event delivery
                 log.exception("dispatch_failed")
             self._check_heartbeat()
+
+    def _drain(self) -> None:
+        """Move what the loop wrote into its rings on: rows to their recordings, frames to the
+        telemetry callback."""
+        loop = self.core.loop
+        for serial, rows in split_rows(loop.record_ring.drain()):
+            rec = self.recordings.get(serial)
+            if rec is not None:
+                rec.append(rows[:, :rec.n_cols])
+            else:
+                self.rows_unclaimed += rows.shape[0]
+        frames = loop.telemetry.frames()
+        cb = self.core.on_telemetry
+        if cb is not None:
+            for frame in frames:
+                cb(views.telemetry_view(frame.to_message()))
 
     @staticmethod
     def _log_event(ev: dict) -> None:
@@ -93,12 +119,15 @@ class Dispatcher:
         else:
             log.info(name, **ev)
 
-    def _close_run(self, run: Any, ev: dict) -> None:
-        rec = run.recording
+    def _close_run(self, serial: int, ev: dict) -> None:
+        self._drain()  # the loop published every row of the run before it said so
+        rec = self.recordings.pop(serial, None)
+        ev = {"run_id": self.run_ids.pop(serial, ""), **ev}
         if rec is not None:
+            rec.event(ev)
             rec.close(end_reason=ev.get("end_reason", ""),
                       trips_json=views.finite(ev.get("trips", [])),
-                      run_id=run.run_id)
+                      run_id=ev.get("run_id", ""))
             if rec.error:
                 ev = {**ev, "recording_error": rec.error}
         self._log_event(ev)
@@ -113,14 +142,17 @@ class Dispatcher:
     def _check_heartbeat(self) -> None:
         core = self.core
         timeout = core.config.operator.heartbeat_timeout_s
-        run = core.loop.run
-        if not timeout or run is None or core.loop.state is not State.RUNNING:
+        if not timeout:
             return
-        if self.heartbeat_fired_for == run.run_id:
+        block = core.loop.status_block
+        serial = int(block.values[block.index["run_serial"]])
+        if not serial or state_of(block) is not State.RUNNING:
+            return
+        if self.heartbeat_fired_for == serial:
             return
         silent = time.monotonic() - core.last_traffic_mono
         if silent > timeout:
-            self.heartbeat_fired_for = run.run_id
+            self.heartbeat_fired_for = serial
             core.loop.post("heartbeat_lost", f"no operator traffic for {silent:.1f} s")
 
 

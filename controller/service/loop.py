@@ -11,10 +11,12 @@ driver-paced, lockstep); the body below is the same for all three.
 
 Operator commands reach the loop as :class:`~controller.service.mailbox.Request` objects,
 applied at the cycle boundary; runs begin and end there too (:mod:`controller.service.mailbox`).  The loop never logs and
-never touches a file: it emits events into the core's outbox queue, publishes typed
-telemetry frames through a lock-free ring (:mod:`controller.service.telemetry`) and fills
-recording rows in preallocated blocks (:mod:`controller.service.recording_rows`).  Timing
-figures live in fixed-size rings (:mod:`controller.service.timing`).
+never touches a file: it emits events through ``emit``, and everything per cycle goes into
+shared memory without a lock: typed telemetry frames and recording rows into single-producer
+rings (:mod:`controller.service.telemetry`, :mod:`controller.service.recording_rows`), timing
+into fixed-size rings (:mod:`controller.service.timing`), and its figures into a seqlocked
+block (:mod:`controller.service.loop_status`).  So the loop can run in a thread of the
+service or in a process of its own (:mod:`controller.service.loop_process`) unchanged.
 """
 
 from __future__ import annotations
@@ -28,17 +30,19 @@ from typing import Any, Callable
 from controller.recentre import recentre_for
 from controller.service.clocks import ClockPolicy, make_clock
 from controller.service.clocks.realtime import apply_realtime
+from controller.service import loop_status
 from controller.service.lifecycle import MOVING, Lifecycle, State
 from controller.service.mailbox import Refused, Request, RequestHandling, Run, Swap
-from controller.service.recording_rows import RowWriter
+from controller.service.recording_rows import SLOT_WIDTH, RowWriter
+from controller.service.rings import SpscRing
 from controller.service.supervisor import (Cause, SafetyActions, StopRamp, Supervisor, Tier,
                                            cause_names)
 from controller.service.telemetry import TelemetryChannel, write_frame
 from controller.service.timing import LoopTiming, RingStats
 from drivers.base import Driver, DriverError, DriverTimeout
 
-#: The item the loop puts in the outbox when a telemetry frame is ready (allocated once).
-TELEMETRY_READY = ("telemetry",)
+#: Seconds of recording rows the shared ring holds before the loop has to stop a run.
+RECORD_RING_S = 8.0
 
 
 class ControlLoop(RequestHandling):
@@ -48,9 +52,10 @@ class ControlLoop(RequestHandling):
         driver: an opened-or-not driver (opened by the loop thread).
         supervisor: the safety supervisor for the current mass.
         rate_hz, clock, ...: from ``[loop]``; ``clock`` is a policy name or object.
-        emit: called (from the loop thread) with ``("event", dict)``, ``("run_closed", run,
-            event)`` and :data:`TELEMETRY_READY` items (then drain :attr:`telemetry`); must
-            not block (the core passes a queue's put).
+        emit: called (from the loop thread) with ``("event", dict, run_serial)`` and
+            ``("run_closed", run_serial, event)`` items; must not block (the core passes a
+            queue's put, or the loop process's pipe).  Telemetry, recording rows, timing and
+            the status block are read from shared memory instead.
     """
 
     def __init__(self, driver: Driver, supervisor: Supervisor, *, rate_hz: int,
@@ -79,8 +84,11 @@ class ControlLoop(RequestHandling):
         self._emit_raw = emit
         self.lifecycle = Lifecycle()
         self.timing = LoopTiming(stats_window)
+        self.status_block = loop_status.new_block()
         self.mailbox: queue.SimpleQueue[Request] = queue.SimpleQueue()
-        self.rows = RowWriter(wait_for_writer_s=60.0 if self.clock.simulated else 0.0)
+        self.record_ring = SpscRing(max(4096, int(RECORD_RING_S * self.rate_hz)), SLOT_WIDTH)
+        self.rows = RowWriter(self.record_ring,
+                              wait_for_writer_s=60.0 if self.clock.simulated else 0.0)
         self.cycle = 0
         self.hydraulics_off = False
         self.run: Run | None = None
@@ -103,6 +111,10 @@ class ControlLoop(RequestHandling):
         self.thread = threading.Thread(target=self._thread_main, name="control-loop", daemon=True)
         self.thread.start()
 
+    def join(self, timeout_s: float) -> None:
+        if self.thread is not None:
+            self.thread.join(timeout_s)
+
     def post(self, op: str, payload: Any = None) -> Request:
         """Queue a request for the next cycle boundary; wait on the returned Request."""
         req = Request(op, payload, self.cycle)
@@ -120,6 +132,10 @@ class ControlLoop(RequestHandling):
     @property
     def ref_scale(self) -> float:
         return self.ramp.ref_scale
+
+    def snapshot(self) -> dict[str, Any]:
+        """Trips, driver health, warnings (:func:`loop_status.snapshot`), from any thread."""
+        return loop_status.snapshot(self)
 
     # -- the thread -----------------------------------------------------------------------
     def _thread_main(self) -> None:
@@ -258,15 +274,15 @@ class ControlLoop(RequestHandling):
 
     def _record(self, run: Run, s: Any, a_ref: float, u: float, wake_ns: int) -> None:
         rows = self.rows
-        if run.recording is not None:
+        if rows.active:
             rows.write(s, wake_ns, run.rows, a_ref, self.ramp.ref_scale, u,
                        self.lifecycle.state.code, self.supervisor, self.driver.mode.value,
                        self.hydraulics_off, run.controller)
             if rows.backlog:
                 rows.backlog = False
                 sup = self.supervisor
-                if sup.external(Cause.RECORDER, sup.last_t_s, "recording writer a whole block "
-                                "pool behind", blocks=run.recording.overflow_blocks):
+                if sup.external(Cause.RECORDER, sup.last_t_s, "recording reader a whole ring "
+                                "behind (no row lost)", ring_rows=rows.ring.capacity):
                     self._program_stop("recorder")
         run.rows += 1
 
@@ -289,12 +305,7 @@ class ControlLoop(RequestHandling):
                 self._finish_pending = True
 
     def _account(self, period_ns: int, latency_ns: int, compute_ns: int, read_ns: int) -> None:
-        t = self.timing
-        t.cycles += 1
-        t.period.add(period_ns)
-        t.wake_latency.add(latency_ns)
-        t.compute.add(compute_ns)
-        t.read.add(read_ns)
+        self.timing.account(period_ns, latency_ns, compute_ns, read_ns)
         self.rows.timing(period_ns, latency_ns, compute_ns)
 
     def _overrun(self, missed: int) -> None:
@@ -313,24 +324,24 @@ class ControlLoop(RequestHandling):
         sup = self.supervisor
         nan = float("nan")
         t_s, d, a, p = (s.t_s, s.disp_m, s.acc_m_s2, s.dp_pa) if s is not None else (nan,) * 4
-        if write_frame(self.telemetry, t_s, self.lifecycle.state.code, d, a, p, u, a_ref,
-                       self.ramp.ref_scale, sup.flags, sup.latched, sup.velocity_m_s,
-                       self.timing.overruns, self.cycle,
-                       run.controller if run is not None else None, self._runs):
-            self._emit_raw(TELEMETRY_READY)
+        write_frame(self.telemetry, t_s, self.lifecycle.state.code, d, a, p, u, a_ref,
+                    self.ramp.ref_scale, sup.flags, sup.latched, sup.velocity_m_s,
+                    self.timing.overruns, self.cycle,
+                    run.controller if run is not None else None,
+                    run.serial if run is not None else 0)
+        loop_status.publish(self.status_block, self)
 
     # -- state changes (loop thread, at cycle boundaries) -----------------------------------
     def _emit(self, event: dict) -> None:
         event.setdefault("cycle", self.cycle)
         s = self.last_sample
         event.setdefault("t_s", s.t_s if s is not None else 0.0)
-        self._emit_raw(("event", event))
         run = self.run
-        if run is not None and run.recording is not None:
-            run.recording.event(event)
+        self._emit_raw(("event", event, run.serial if run is not None else 0))
 
     def _transition(self, to: State, why: str, **extra: Any) -> None:
         prev = self.lifecycle.transition(to)
+        loop_status.publish(self.status_block, self)
         self._emit({"event": "state_changed", "from": prev.value, "to": to.value, "why": why,
                     **extra})
 
@@ -388,4 +399,4 @@ class ControlLoop(RequestHandling):
 
 
 __all__ = ["ControlLoop", "LoopTiming", "RingStats", "Request", "Refused", "Run", "Swap",
-           "TELEMETRY_READY", "apply_realtime"]
+           "apply_realtime"]

@@ -13,14 +13,15 @@ import queue
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from controller.recentre import recentre_for
+from controller.service import loop_status
 from controller.service.lifecycle import (MOVING, IllegalTransition, State, check_command,
                                           command_transitions)
-from controller.service.recorder import Recording
 from controller.service.supervisor import Cause, Supervisor, cause_names
 from drivers.base import Driver
 
@@ -55,15 +56,29 @@ class Refused(Exception):
         super().__init__(message)
 
 
+@dataclass(frozen=True)
+class RecordingTicket:
+    """The loop's handle on a run's recording: its rows go into the shared ring tagged with
+    ``serial``; the file itself (:class:`~controller.service.recorder.Recording`) stays with
+    the service's dispatcher, which may be in another process."""
+
+    path: Path
+    serial: int
+
+
 @dataclass
 class Run:
-    """A run prepared off-loop: a fresh controller loaded with its motion, and its recording."""
+    """A run prepared off-loop: a fresh controller loaded with its motion, and its recording.
+
+    ``serial`` numbers the runs of the service (telemetry frames and recording rows carry it).
+    """
 
     run_id: str
     controller: Any
     desired_acc_m_s2: np.ndarray
-    recording: Recording | None
+    recording: RecordingTicket | None
     meta: dict = field(default_factory=dict)
+    serial: int = 0
     end_reason: str = ""
     start_cycle: int = 0
     rows: int = 0
@@ -105,6 +120,7 @@ class RequestHandling:
         except Exception as exc:  # a bad request must never stop the loop
             req.error = Refused("internal_error", f"{type(exc).__name__}: {exc}")
         finally:
+            loop_status.publish(self.status_block, self)
             req.done.set()
 
     def _dispatch(self, req: Request) -> Any:
@@ -165,6 +181,10 @@ class RequestHandling:
             self.safety.restore(self.driver)
             self.hydraulics_off = False
             self._transition(State.IDLE, "operator reset")
+        elif op == "snapshot":
+            return loop_status.snapshot(self)
+        elif op == "clear_timing":
+            self.timing.clear()
         elif op == "shutdown":
             self._shutdown = True
             if state in MOVING:
@@ -188,12 +208,13 @@ class RequestHandling:
         self.driver.enable()
         self.run = run
         self._runs += 1
-        self.telemetry.new_run(self._runs, tuple(run.controller.SIGNALS))
+        self.telemetry.new_run(run.serial, tuple(run.controller.SIGNALS))
         run.trips0 = len(self.supervisor.trips)
         run.start_cycle = self.cycle
         self.ramp.reset()
         self._post_trip_left = -1
-        self.rows.begin(run.recording, time.monotonic_ns())
+        if run.recording is not None:
+            self.rows.begin(run.serial)
         self._transition(State.RUNNING, "start", run_id=run.run_id)
         self._emit({"event": "run_started", "run_id": run.run_id, **run.meta})
 
@@ -201,19 +222,19 @@ class RequestHandling:
         run = self.run
         if run is None:
             return
-        self.rows.finish()
+        if self.rows.active and not self.rows.finish():
+            run.end_reason = (run.end_reason or "ended") + ",recording_rows_lost"
         ev = {"event": "run_ended", "run_id": run.run_id, "end_reason": run.end_reason or "ended",
               "n_samples": run.rows, "cycle": self.cycle,
               "t_s": self.last_sample.t_s if self.last_sample is not None else 0.0,
               "recording": str(run.recording.path) if run.recording else None,
               "trips": [t.as_dict() for t in self.supervisor.trips[run.trips0:]]}
-        if run.recording is not None:
-            run.recording.event(ev)
         self.run = None
         self._post_trip_left = -1
-        # The core closes the file, then publishes the event: a console that opens the
-        # recording on run_ended finds it complete.
-        self._emit_raw(("run_closed", run, ev))
+        loop_status.publish(self.status_block, self)
+        # The dispatcher writes the event and closes the file, then publishes the event: a
+        # console that opens the recording on run_ended finds it complete.
+        self._emit_raw(("run_closed", run.serial, ev))
 
     def _abandon_run(self, reason: str) -> None:
         run = self.run

@@ -218,6 +218,13 @@ class Recording:
         else:
             self._free.put(block)
 
+    def append(self, rows: np.ndarray) -> None:
+        """Queue rows (n, >= n_cols; the columns past n_cols are ignored) for the writer;
+        the array is the writer's from now on.  Off the real-time path (the dispatcher
+        draining the loop's ring)."""
+        if rows.shape[0]:
+            self._q.put(("owned", rows, rows.shape[0]))
+
     def event(self, event: Mapping[str, Any]) -> None:
         """Queue one event (a dict, JSON-encoded by the writer).  Real-time path."""
         self._q.put(("event", event, 0))
@@ -249,6 +256,9 @@ class Recording:
                 if kind == "rows":
                     self._write_rows(payload, n)
                     self._free.put(payload)
+                    dirty = True
+                elif kind == "owned":
+                    self._write_rows(payload, n)
                     dirty = True
                 elif kind == "event":
                     ev = self._events

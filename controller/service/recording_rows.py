@@ -1,40 +1,52 @@
-"""The loop's side of a recording: one row per cycle into a block, blocks handed to the
-recording's writer thread.
+"""The loop's side of a recording: one row per cycle into a shared-memory ring.
 
-The loop fills rows of a preallocated block (from the recording's pool) and hands the block
-over when it is full or ``handover_s`` old, so a crash loses less than the recording's flush
-interval.  Nothing here touches a file.  When the writer has fallen behind so far that the
-pool is empty, :meth:`Recording.take_block` still returns a block (no sample is lost) and
-the handover says so (``backlog``): the loop then raises a program stop.  Under a
-simulated clock the loop instead waits for the writer (``wait_for_writer_s``): simulated
-time costs nothing to hold, and a lockstep run must not end for want of disk speed.
+The loop fills one ring slot per cycle (:class:`RowWriter`); the service's dispatcher drains
+the ring off the real-time path, in the loop's process or another one (the ring is shared
+memory), and hands the rows to the recording's writer thread
+(:class:`controller.service.recorder.Recording`).  Slot column 0 holds the run's serial, so
+rows of a run that has just ended never land in the next run's file.
+
+A full ring loses no sample: the row goes to an overflow list (the one allocation of this
+path, only when the reader has fallen a whole ring behind), the writer reports ``backlog``
+and the loop raises a program stop; the overflow is moved into the ring as room appears,
+and the run's end waits for it.  Under a simulated clock the loop instead waits for room
+(``wait_for_writer_s``): simulated time costs nothing to hold, and a lockstep run must not
+end for want of disk speed.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
 from numba import njit
 
-from controller.service.recorder import COL, N_BASE, VALVE_MODE_CODES, Recording
+from controller.service.recorder import COL, N_BASE, VALVE_MODE_CODES
+from controller.service.rings import SpscRing
 from controller.service.supervisor import S_FLAGS, S_STOP, S_VEL
+from controller.service.telemetry import MAX_SIGNALS
 
-# Block columns, bound once (rows are written by index).
-_C_T, _C_WALL, _C_CYC, _C_DES, _C_SCALE, _C_U = (COL[n] for n in (
+#: Ring slot layout: [run serial, row (N_BASE channels, then up to MAX_SIGNALS signals)].
+SLOT_WIDTH = 1 + N_BASE + MAX_SIGNALS
+_R = 1  # first row column in a slot
+
+# Row columns, bound once (rows are written by index).
+_C_T, _C_WALL, _C_CYC, _C_DES, _C_SCALE, _C_U = (_R + COL[n] for n in (
     "t_s", "wall_time_s", "cycle", "desired_acc_m_s2", "ref_scale", "valve_cmd_v"))
-_C_D, _C_A, _C_P, _C_SEQ, _C_VALID = (COL[n] for n in ("disp_m", "acc_m_s2", "dp_pa", "seq", "valid"))
-_C_STATE, _C_FLAGS, _C_LATCH, _C_VMODE, _C_HYD = (COL[n] for n in (
+_C_D, _C_A, _C_P, _C_SEQ, _C_VALID = (_R + COL[n] for n in ("disp_m", "acc_m_s2", "dp_pa", "seq", "valid"))
+_C_STATE, _C_FLAGS, _C_LATCH, _C_VMODE, _C_HYD = (_R + COL[n] for n in (
     "state", "safety_flags", "safety_latched", "valve_mode", "hydraulics_off"))
-_C_VEL, _C_STOP, _C_PER, _C_LAT, _C_CMP = (COL[n] for n in (
+_C_VEL, _C_STOP, _C_PER, _C_LAT, _C_CMP = (_R + COL[n] for n in (
     "velocity_est_m_s", "predicted_stop_m", "period_us", "wake_latency_us", "compute_us"))
 
 
 @njit(cache=True)
-def _fill_row(row, sup_st, have, t_s, d, a, p, seq, valid, wall_s, row_no, a_ref, scale, u,
-              state_code, latched, valve_mode, hydraulics_off):
-    """One recording row from the cycle's values and the supervisor's state (compiled)."""
+def _fill_row(row, serial, sup_st, have, t_s, d, a, p, seq, valid, wall_s, row_no, a_ref,
+              scale, u, state_code, latched, valve_mode, hydraulics_off):
+    """One ring slot from the cycle's values and the supervisor's state (compiled)."""
+    row[0] = serial
     if have:
         row[_C_T] = t_s
         row[_C_D] = d
@@ -62,72 +74,125 @@ def _fill_row(row, sup_st, have, t_s, d, a, p, seq, valid, wall_s, row_no, a_ref
 
 
 class RowWriter:
-    """Rows of the current run's recording (loop thread only)."""
+    """Rows of the current run into the shared ring (loop thread only).
 
-    def __init__(self, wait_for_writer_s: float = 0.0) -> None:
+    A row is filled in its slot at once and published after :meth:`timing` adds the cycle's
+    durations (known only at its end), or by the next row, whichever comes first.
+    """
+
+    def __init__(self, ring: SpscRing, wait_for_writer_s: float = 0.0) -> None:
+        self.ring = ring
         self.wait_for_writer_s = wait_for_writer_s
-        self.rec: Recording | None = None
-        self.blk: np.ndarray | None = None
-        self.i = 0
-        self.t0_ns = 0
-        self.handover_ns = 0
-        self.row_i = -1
+        self.serial = 0
         self.backlog = False
+        self.overflowed = 0           # rows that found the ring full (all kept)
+        self._overflow: list[np.ndarray] = []
+        self._row: np.ndarray | None = None
+        self._claimed = False
+        self._spill = np.empty(SLOT_WIDTH)
 
-    def begin(self, rec: Recording | None, now_ns: int) -> None:
-        self.rec = rec
-        self.row_i = -1
+    @property
+    def active(self) -> bool:
+        return self.serial != 0
+
+    def begin(self, serial: int) -> None:
+        self.serial = int(serial)
         self.backlog = False
-        if rec is not None:
-            self.blk = self._take()
-            self.i = 0
-            self.t0_ns = now_ns
-            self.handover_ns = int(rec.handover_s * 1e9)
-
-    def _take(self) -> np.ndarray:
-        blk, spare = self.rec.take_block_checked(self.wait_for_writer_s)
-        if not spare:
-            self.backlog = True
-        return blk
+        self.overflowed = 0
 
     def write(self, s: Any, wall_ns: int, row_no: int, a_ref: float, scale: float, u: float,
               state_code: int, sup: Any, valve_mode: str, hydraulics_off: bool,
               controller: Any) -> None:
-        blk = self.blk
-        i = self.i
-        if i >= blk.shape[0] or wall_ns - self.t0_ns >= self.handover_ns:
-            self.rec.submit(blk, i)
-            blk = self.blk = self._take()
-            i = 0
-            self.t0_ns = wall_ns
-        row = blk[i]
+        if self._claimed or self._row is not None:
+            self._publish()
+        row = self._slot()
         if s is not None:
-            _fill_row(row, sup.kernel_state, True, s.t_s, s.disp_m, s.acc_m_s2, s.dp_pa, s.seq, s.valid,
+            _fill_row(row, self.serial, sup.kernel_state, True, s.t_s, s.disp_m, s.acc_m_s2,
+                      s.dp_pa, s.seq, s.valid, wall_ns * 1e-9, row_no, a_ref, scale, u,
+                      state_code, sup.latched, VALVE_MODE_CODES[valve_mode], hydraulics_off)
+        else:
+            _fill_row(row, self.serial, sup.kernel_state, False, 0.0, 0.0, 0.0, 0.0, 0, 0,
                       wall_ns * 1e-9, row_no, a_ref, scale, u, state_code, sup.latched,
                       VALVE_MODE_CODES[valve_mode], hydraulics_off)
-        else:
-            _fill_row(row, sup.kernel_state, False, 0.0, 0.0, 0.0, 0.0, 0, 0, wall_ns * 1e-9, row_no,
-                      a_ref, scale, u, state_code, sup.latched, VALVE_MODE_CODES[valve_mode],
-                      hydraulics_off)
-        controller.signals_into(row[N_BASE:])
-        self.row_i = i
-        self.i = i + 1
+        n = len(controller.SIGNALS)
+        if n:
+            controller.signals_into(row[_R + N_BASE:_R + N_BASE + min(n, MAX_SIGNALS)])
+        self._row = row
 
     def timing(self, period_ns: int, latency_ns: int, compute_ns: int) -> None:
-        """The timing of the cycle whose row was written last (known only after it)."""
-        if self.row_i >= 0:
-            row = self.blk[self.row_i]
+        """The timing of the cycle whose row was written last; publishes that row."""
+        row = self._row
+        if row is not None:
             row[_C_PER] = period_ns * 1e-3
             row[_C_LAT] = latency_ns * 1e-3
             row[_C_CMP] = compute_ns * 1e-3
-            self.row_i = -1
+            self._publish()
 
-    def finish(self) -> None:
-        if self.rec is not None and self.blk is not None:
-            self.rec.submit(self.blk, self.i)
-        self.rec = None
-        self.blk = None
-        self.i = 0
+    def finish(self, wait_s: float = 5.0) -> bool:
+        """End of the run: publish the last row and move the overflow into the ring (waiting
+        up to ``wait_s`` for room).  False if rows are still waiting (the reader is stuck)."""
+        if self._row is not None:
+            self._publish()
+        deadline = time.monotonic() + wait_s
+        while self._overflow and not self._drain_overflow():
+            if time.monotonic() > deadline:
+                self._overflow.clear()
+                self.serial = 0
+                return False
+            time.sleep(0.001)
+        self.serial = 0
+        return True
+
+    # -- the ring ------------------------------------------------------------------------------
+    def _slot(self) -> np.ndarray:
+        ring = self.ring
+        if self._overflow and not self._drain_overflow():
+            return self._spill
+        j = ring.claim_quiet()
+        if j < 0 and self.wait_for_writer_s > 0:
+            deadline = time.monotonic() + self.wait_for_writer_s
+            while j < 0 and time.monotonic() < deadline:
+                time.sleep(0.0002)
+                j = ring.claim_quiet()
+        if j < 0:
+            return self._spill
+        self._claimed = True
+        return ring.slots[j]
+
+    def _publish(self) -> None:
+        if self._claimed:
+            self.ring.publish()
+            self._claimed = False
+        elif self._row is not None:
+            # The ring was full when this row was written: keep it, and say so once per run.
+            self._overflow.append(self._row.copy())
+            self.overflowed += 1
+            if self.overflowed == 1:
+                self.backlog = True
+        self._row = None
+
+    def _drain_overflow(self) -> bool:
+        ring = self.ring
+        while self._overflow:
+            j = ring.claim_quiet()
+            if j < 0:
+                return False
+            ring.slots[j] = self._overflow.pop(0)
+            ring.publish()
+        return True
 
 
-__all__ = ["RowWriter"]
+def split_rows(slots: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """Drained slots grouped by run serial, in order: ``[(serial, rows), ...]`` (rows are
+    the slot columns after the serial)."""
+    if slots.shape[0] == 0:
+        return []
+    serial = slots[:, 0].astype(np.int64)
+    cuts = np.flatnonzero(np.diff(serial)) + 1
+    out = []
+    for part in np.split(np.arange(serial.size), cuts):
+        out.append((int(serial[part[0]]), slots[part, _R:]))
+    return out
+
+
+__all__ = ["RowWriter", "SLOT_WIDTH", "split_rows"]

@@ -47,6 +47,14 @@ class SpscRing:
             return -1
         return head % self.capacity
 
+    def claim_quiet(self) -> int:
+        """:meth:`claim` without counting a full ring as dropped (a producer that retries)."""
+        ctr = self._ctr
+        head = int(ctr[_HEAD])
+        if head - int(ctr[_TAIL]) >= self.capacity:
+            return -1
+        return head % self.capacity
+
     def publish(self) -> None:
         """The claimed slot is filled: make it visible to the consumer."""
         self._ctr[_HEAD] += 1

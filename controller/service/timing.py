@@ -1,7 +1,9 @@
 """Timing figures of the control loop: fixed-size rings of durations and overrun counters.
 
-:meth:`RingStats.add` and the counters run in the real-time path and allocate nothing; the
-summaries run off it.
+Rings and counters live in shared memory (:mod:`controller.service.shm`), so the service
+process reads the figures of a loop running in its own process without asking it.
+:meth:`RingStats.add` and the counters run in the real-time path (compiled, allocating
+nothing); the summaries run off it, in whichever process asks.
 """
 
 from __future__ import annotations
@@ -10,6 +12,24 @@ import math
 from typing import Any
 
 import numpy as np
+from numba import njit
+
+from controller.service.shm import shared_array
+
+_I, _N, _MAX, _COUNT = 0, 1, 2, 3
+
+
+@njit(cache=True)
+def _ring_add(buf, ctr, v_ns):
+    i = ctr[_I]
+    buf[i] = v_ns
+    i += 1
+    ctr[_I] = 0 if i == buf.shape[0] else i
+    if ctr[_N] < buf.shape[0]:
+        ctr[_N] += 1
+    if v_ns > ctr[_MAX]:
+        ctr[_MAX] = v_ns
+    ctr[_COUNT] += 1
 
 
 class RingStats:
@@ -19,31 +39,32 @@ class RingStats:
     it (it copies the ring) and gives p50 / p99 over the ring and the all-time max, in us.
     """
 
-    __slots__ = ("_buf", "_i", "_n", "max_ns", "count")
+    __slots__ = ("_buf", "_ctr")
 
     def __init__(self, size: int):
-        self._buf = np.zeros(int(size), dtype=np.int64)
-        self.clear()
+        self._buf = shared_array(int(size), np.int64)
+        self._ctr = shared_array(4, np.int64)
 
     def clear(self) -> None:
-        self._i = 0
-        self._n = 0
-        self.max_ns = 0
-        self.count = 0
+        self._ctr[:] = 0
 
     def add(self, v_ns: int) -> None:
-        i = self._i
-        self._buf[i] = v_ns
-        i += 1
-        self._i = 0 if i == self._buf.shape[0] else i
-        if self._n < self._buf.shape[0]:
-            self._n += 1
-        if v_ns > self.max_ns:
-            self.max_ns = v_ns
-        self.count += 1
+        _ring_add(self._buf, self._ctr, v_ns)
+
+    @property
+    def max_ns(self) -> int:
+        return int(self._ctr[_MAX])
+
+    @property
+    def count(self) -> int:
+        return int(self._ctr[_COUNT])
 
     def values_ns(self) -> np.ndarray:
-        return self._buf[:self._n].copy()
+        """The ring's values, oldest first."""
+        n, i = int(self._ctr[_N]), int(self._ctr[_I])
+        if n < self._buf.shape[0]:
+            return self._buf[:n].copy()
+        return np.concatenate((self._buf[i:], self._buf[:i]))
 
     def summary(self) -> dict[str, float]:
         v = self.values_ns()
@@ -52,6 +73,9 @@ class RingStats:
         p50, p99 = np.percentile(v, [50.0, 99.0])
         return {"p50_us": float(p50) / 1e3, "p99_us": float(p99) / 1e3,
                 "max_us": self.max_ns / 1e3, "n": int(self.count)}
+
+
+_OVERRUNS, _CONSECUTIVE, _WORST, _CYCLES = 0, 1, 2, 3
 
 
 class LoopTiming:
@@ -64,28 +88,38 @@ class LoopTiming:
         #: The driver read inside the compute time (the in-process plant's step, a bus
         #: exchange); 0 when the read is the wait for the sample (driver-paced clock).
         self.read = RingStats(window)
-        self.overruns = 0
-        self.consecutive_overruns = 0
-        self.worst_consecutive_overruns = 0
-        self.cycles = 0
+        self._ctr = shared_array(4, np.int64)
+
+    overruns = property(lambda self: int(self._ctr[_OVERRUNS]))
+    consecutive_overruns = property(lambda self: int(self._ctr[_CONSECUTIVE]))
+    worst_consecutive_overruns = property(lambda self: int(self._ctr[_WORST]))
+    cycles = property(lambda self: int(self._ctr[_CYCLES]))
+
+    def account(self, period_ns: int, latency_ns: int, compute_ns: int, read_ns: int) -> None:
+        """One cycle's durations (real-time path)."""
+        self._ctr[_CYCLES] += 1
+        self.period.add(period_ns)
+        self.wake_latency.add(latency_ns)
+        self.compute.add(compute_ns)
+        self.read.add(read_ns)
 
     def missed(self, n: int) -> int:
         """A cycle that missed ``n`` deadlines (samples): the streak of such cycles so far."""
-        self.overruns += n
-        self.consecutive_overruns += 1
-        if self.consecutive_overruns > self.worst_consecutive_overruns:
-            self.worst_consecutive_overruns = self.consecutive_overruns
-        return self.consecutive_overruns
+        c = self._ctr
+        c[_OVERRUNS] += n
+        c[_CONSECUTIVE] += 1
+        if c[_CONSECUTIVE] > c[_WORST]:
+            c[_WORST] = c[_CONSECUTIVE]
+        return int(c[_CONSECUTIVE])
 
     def on_time(self) -> None:
         """A cycle that met its deadline ends the streak."""
-        self.consecutive_overruns = 0
+        self._ctr[_CONSECUTIVE] = 0
 
     def clear(self) -> None:
         for r in (self.period, self.wake_latency, self.compute, self.read):
             r.clear()
-        self.overruns = self.consecutive_overruns = self.worst_consecutive_overruns = 0
-        self.cycles = 0
+        self._ctr[:] = 0
 
     def summary(self) -> dict[str, Any]:
         return {"period": self.period.summary(), "wake_latency": self.wake_latency.summary(),

@@ -10,13 +10,14 @@ with the supervisor's ``cycle``); this module turns them into the operator proto
   was built at start-up or the last ``load``: trips) and ``cycle`` (the recording's channel,
   cycles since the start of the run).
 
-Pure apart from reading the core's attributes; off the real-time path (dispatcher and
-operator threads).
+Pure apart from reading the core's attributes and the loop's shared figures; off the
+real-time path (dispatcher and operator threads).
 """
 
 from __future__ import annotations
 
 import math
+import os
 from typing import Any
 
 from controller.service.supervisor import cause_names
@@ -60,7 +61,7 @@ def telemetry_view(message: dict) -> dict:
     return finite(message)
 
 
-def console_block(core: Any, health: dict) -> dict[str, Any]:
+def console_block(core: Any, health: dict, hydraulics_off: bool) -> dict[str, Any]:
     """What a live operator display needs beside the snapshot: the valve mode, the
     hydraulics, every limit with its value (a load may change them, so they are read here,
     not from the config), the table's ratings that the feasibility check uses (the rig
@@ -76,7 +77,7 @@ def console_block(core: Any, health: dict) -> dict[str, Any]:
         # output: the hydraulics output as the driver last drove it ("on"/"off");
         # off_output: the loop raised hydraulics-off (an interlock), until a reset.
         "hydraulics": {"output": health.get("hydraulics", "unknown"),
-                       "off_output": core.loop.hydraulics_off},
+                       "off_output": hydraulics_off},
         "limits": {"stroke_m": lim.stroke_m, "stop_within_m": lim.stop_within_m,
                    "velocity_limit_m_s": lim.velocity_limit_m_s,
                    "accel_limit_m_s2": lim.accel_limit_m_s2,
@@ -97,42 +98,45 @@ def console_block(core: Any, health: dict) -> dict[str, Any]:
 
 def status_view(core: Any) -> dict[str, Any]:
     """The ``status`` snapshot: state, loaded motion, run progress, timing, safety, the
-    console block (valve mode, hydraulics, limits, ratings, paths) and start-up problems."""
+    console block (valve mode, hydraulics, limits, ratings, paths) and start-up problems.
+
+    The loop's figures come from its shared block and timing rings; trips, health and
+    warnings from its snapshot (:mod:`controller.service.loop_status`), in either isolation."""
+    from controller.service.loop_status import sample_of, state_of
+
     lp = core.loop
-    sup = lp.supervisor
-    run = lp.run
-    s = lp.last_sample
+    fig = lp.status_block.read()
+    slow = lp.snapshot()
+    hyd_off = bool(fig["hydraulics_off"])
     out: dict[str, Any] = {
-        "state": lp.state.value, "uptime_s": core.uptime_s(), "rate_hz": core.config.loop.rate_hz,
-        "clock": core.config.loop.clock, "loop_alive": lp.alive, "loop_crashed": lp.crashed,
+        "state": state_of(lp.status_block).value, "uptime_s": core.uptime_s(),
+        "rate_hz": core.config.loop.rate_hz, "clock": core.config.loop.clock,
+        "isolation": core.isolation, "loop_pid": getattr(lp, "pid", None) or os.getpid(),
+        "loop_alive": lp.alive, "loop_crashed": lp.crashed,
         "loaded": core.loaded.summary() if core.loaded else None,
         "run": None, "last_run": core.last_run,
-        "timing": lp.timing.summary(), "rt_warnings": list(lp.rt_warnings),
-        "safety": {"flags": cause_names(sup.flags), "latched": cause_names(sup.latched),
-                   "hydraulics_off": lp.hydraulics_off,
-                   "trips": [trip_view(t.as_dict()) for t in sup.trips[-10:]],
-                   "velocity_m_s": sup.velocity_m_s, "predicted_stop_m": sup.predicted_stop_m},
-        "sample": None if s is None else {"t_s": s.t_s, "disp_m": s.disp_m,
-                                          "acc_m_s2": s.acc_m_s2, "dp_pa": s.dp_pa,
-                                          "seq": s.seq},
-        "valve_cmd_v": lp.last_u, "ref_scale": lp.ref_scale,
+        "timing": lp.timing.summary(), "rt_warnings": list(slow["rt_warnings"]),
+        "safety": {"flags": cause_names(int(fig["safety_flags"])),
+                   "latched": cause_names(int(fig["safety_latched"])),
+                   "hydraulics_off": hyd_off,
+                   "trips": [trip_view(t) for t in slow["trips"]],
+                   "velocity_m_s": fig["velocity_m_s"], "predicted_stop_m": fig["predicted_stop_m"]},
+        "sample": sample_of(fig),
+        "valve_cmd_v": fig["valve_cmd_v"], "ref_scale": fig["ref_scale"],
         "heartbeat_timeout_s": core.config.operator.heartbeat_timeout_s,
         "specimen_mass_kg": core.specimen_mass_kg,
     }
-    try:
-        health = dict(core.driver.health())
-    except Exception as exc:  # noqa: BLE001 -- a status must answer whatever the driver does
-        health = {"error": str(exc)}
-    if lp.driver_open_error:
-        health["open_error"] = lp.driver_open_error
+    health = dict(slow["health"])
+    if slow["driver_open_error"]:
+        health["open_error"] = slow["driver_open_error"]
     out["driver"] = health
-    out.update(console_block(core, health))
-    out["problems"] = core.problems()
-    if run is not None:
-        out["run"] = {"run_id": run.run_id, "k": run.controller.k,
-                      "n_samples": run.controller.n_samples, "rows": run.rows,
-                      "recording": str(run.recording.path) if run.recording else None,
-                      "progress": run.controller.k / max(1, run.controller.n_samples)}
+    out.update(console_block(core, health, hyd_off))
+    out["problems"] = core.problems(slow)
+    run = slow["run"]
+    if run is not None and fig["run_serial"]:
+        k, n = int(fig["run_k"]), int(fig["run_n_samples"])
+        out["run"] = {"run_id": run["run_id"], "k": k, "n_samples": n, "rows": int(fig["run_rows"]),
+                      "recording": run["recording"], "progress": k / max(1, n)}
     return finite(out)
 
 
