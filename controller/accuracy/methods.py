@@ -7,7 +7,9 @@ returns its summary row, so any executor can map it.  Per case, as a lab would d
    variant (:mod:`controller.accuracy.identify`), with a fresh sensor-noise seed;
 2. ``comp``: play the regularised-inverse drive once (:mod:`controller.accuracy.inverse`),
    or, with ``Case.adaptive``, the same drive corrected online by the adaptive feedforward
-   (:mod:`controller.accuracy.adaptive`);
+   (:mod:`controller.accuracy.adaptive`); the valve command passes the flow linearisation
+   (:mod:`controller.accuracy.flowlin`), in the identification run as in the test, and its
+   load-pressure forecast comes from that identification;
    ``iter``: iterate the drive (:mod:`controller.accuracy.iterate`), each run with a fresh
    seed; the row's metrics are those of the best run, ``iteration_nrms_pct`` every run's.
 
@@ -23,8 +25,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from controller.accuracy.frf import FrequencyResponse
-from controller.accuracy.identify import identify
+from controller.accuracy.flowlin import FlowLinearised, pressure_forecast
+from controller.accuracy.frf import FrequencyResponse, estimate_h1
+from controller.accuracy.identify import identification_signal, identify
 from controller.accuracy.inverse import compensate
 from controller.accuracy.iterate import iterate
 from controller.accuracy.params import AccuracyParams, load_accuracy_params
@@ -85,12 +88,19 @@ def concat(a: RunResult, b: RunResult) -> RunResult:
                      None if a.truth_acc_m_s2 is None else cat([a.truth_acc_m_s2, b.truth_acc_m_s2]))
 
 
+def flow_linearised(ctrl, params: AccuracyParams, dp_forecast_pa: np.ndarray | None = None) -> FlowLinearised:
+    """``ctrl`` behind the flow linearisation, with the rig's rated supply pressure."""
+    from drivers.rig import default_rig
+    f = params.flow_linearisation
+    return FlowLinearised(ctrl, default_rig().hydraulics.supply_pressure_pa, f.min_root, f.lead_s,
+                          dp_forecast_pa)
+
+
 def identify_case(case, params: AccuracyParams) -> FrequencyResponse:
     """The case's rig identified with its specimen mounted (see :func:`identify_specimen`)."""
     return identify_specimen(case.controller, case.mass_kg, case.plant, case.inner, case.rate_hz, params)
 
 
-@lru_cache(maxsize=16)
 def identify_specimen(controller: str, mass_kg: float, plant: str, inner: str, rate_hz: float,
                       params: AccuracyParams) -> FrequencyResponse:
     """Identify one rig set-up: controller, specimen, plant variant, inner loop.
@@ -99,14 +109,27 @@ def identify_specimen(controller: str, mass_kg: float, plant: str, inner: str, r
     it; the result depends on the set-up only (its seed is ``"identify/mass/<set-up>/run"``),
     so it is the same whichever worker process computes it first.
     """
+    return identify_setup(controller, mass_kg, plant, inner, rate_hz, params, False)[0]
+
+
+@lru_cache(maxsize=16)
+def identify_setup(controller: str, mass_kg: float, plant: str, inner: str, rate_hz: float,
+                   params: AccuracyParams, flow_lin: bool) -> tuple[FrequencyResponse, FrequencyResponse]:
+    """:func:`identify_specimen`, optionally with the flow linearisation in the command path
+    (then its own seed, ``<set-up>:flowlin``); returns the responses from the drive to the
+    table acceleration and to the load pressure, both from the one characterisation run."""
     from controller.campaign import Case
     case = Case("identify", mass_kg, controller, rate_hz=rate_hz, plant=plant, inner=inner)
     ctrl = build_case_controller(case)
-    seed = run_seed("identify", mass_kg, f"{controller}:{plant}:{inner}", "run")
-    frf, _ = identify(ctrl, make_driver(case, seed), params.identification, rate_hz,
-                      {"rig": f"sim:{plant}", "specimen_mass_kg": mass_kg, "inner": inner,
-                       "sensor_seed": seed})
-    return frf
+    label = f"{controller}:{plant}:{inner}" + (":flowlin" if flow_lin else "")
+    seed = run_seed("identify", mass_kg, label, "run")
+    prov = {"rig": f"sim:{plant}", "specimen_mass_kg": mass_kg, "inner": inner, "sensor_seed": seed,
+            "flow_linearised": flow_lin}
+    frf, res = identify(flow_linearised(ctrl, params) if flow_lin else ctrl, make_driver(case, seed),
+                        params.identification, rate_hz, prov)
+    dp = estimate_h1(identification_signal(params.identification, rate_hz), res.dp_pa, rate_hz,
+                     params.identification.segment_s, {**frf.provenance, "output": "dp_pa"})
+    return frf, dp
 
 
 def run_method(case, motion=None, params: AccuracyParams | None = None) -> dict:
@@ -119,18 +142,24 @@ def run_method(case, motion=None, params: AccuracyParams | None = None) -> dict:
     if motion is None:
         motion = _prepared(case.record, case.scale, case.rate_hz, case.records_dir)
     desired = np.asarray(motion.acc_m_s2)
-    frf = identify_case(case, params)
+    if case.method == "comp":
+        frf, dp_frf = identify_setup(case.controller, case.mass_kg, case.plant, case.inner, case.rate_hz,
+                                     params, True)
+    else:
+        frf = identify_case(case, params)
     ctrl = build_case_controller(case)
     label = case.method + ("-adaptive" if case.adaptive else "") + ("-damage" if case.damage else "")
     extra: dict = {}
     if case.method == "comp":
         seed = run_seed(case.record, case.mass_kg, label, "run")
+        drive = compensate(desired, frf, params.inverse)
+        forecast = pressure_forecast(drive, dp_frf, params.inverse)
         if case.adaptive:
             from controller.accuracy.adaptive import AdaptiveFeedforward
+            # Its drive starts from this same inverse drive, so the forecast holds for it too.
             ctrl = AdaptiveFeedforward(ctrl, frf, params.inverse, params.adaptive)
-            res = play(ctrl, desired, make_driver(case, seed), case.damage)
-        else:
-            res = play(ctrl, compensate(desired, frf, params.inverse), make_driver(case, seed), case.damage)
+            drive = desired
+        res = play(flow_linearised(ctrl, params, forecast), drive, make_driver(case, seed), case.damage)
     elif case.method == "iter":
         runs: dict[int, RunResult] = {}
 

@@ -55,6 +55,12 @@ class AdaptiveParams:
 
 
 @dataclass(frozen=True, slots=True)
+class FlowLinearisation:
+    min_root: float
+    lead_s: float
+
+
+@dataclass(frozen=True, slots=True)
 class InnerRetune:
     k_af_v_per_m_s2: float
 
@@ -66,6 +72,7 @@ class AccuracyParams:
     iteration: IterationParams
     adaptive: AdaptiveParams
     inner_retune: InnerRetune
+    flow_linearisation: FlowLinearisation
 
     def with_changes(self, **sections) -> "AccuracyParams":
         """Copy with fields replaced, e.g. ``with_changes(iteration={"alpha": 0.5})``."""
@@ -73,7 +80,8 @@ class AccuracyParams:
 
 
 _SECTIONS = {"identification": IdentifyParams, "inverse": InverseParams, "iteration": IterationParams,
-             "adaptive": AdaptiveParams, "inner_retune": InnerRetune}
+             "adaptive": AdaptiveParams, "inner_retune": InnerRetune,
+             "flow_linearisation": FlowLinearisation}
 
 
 def load_accuracy_params(path: str | Path | None = None) -> AccuracyParams:
@@ -85,6 +93,8 @@ def load_accuracy_params(path: str | Path | None = None) -> AccuracyParams:
         raise ParamsError(f"{p}: identification.f_lo_hz must be below f_hi_hz")
     if not 0.0 < out.iteration.alpha <= 1.0:
         raise ParamsError(f"{p}: iteration.alpha must be in (0, 1], got {out.iteration.alpha}")
+    if not 0.0 < out.flow_linearisation.min_root <= 1.0:
+        raise ParamsError(f"{p}: flow_linearisation.min_root must be in (0, 1]")
     if out.adaptive.lookahead >= out.adaptive.taps:
         raise ParamsError(f"{p}: adaptive.lookahead must be below adaptive.taps")
     return out
