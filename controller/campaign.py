@@ -189,8 +189,8 @@ def build_method_cases(records: Iterable[str], masses: Iterable[float], methods:
                        scales: dict[str, float], rate_hz: float, records_dir: str | None,
                        robustness: bool = False) -> list[Case]:
     """The ``comp`` and ``iter`` cases of every record and mass (mrac+tvc), and with
-    ``robustness`` the damage cases (comp fixed and adaptive, with and without damage, at
-    7.5 t) and the perturbed-plant cases (uncompensated and iter at 10 t)."""
+    ``robustness`` the damage cases (with comp: fixed and adaptive, with and without damage,
+    at 7.5 t) and the perturbed-plant cases (with iter: uncompensated and iter at 10 t)."""
     from plant_sim.params_variants import PERTURBED
 
     methods = [m for m in methods if m != "paper"]
@@ -199,13 +199,15 @@ def build_method_cases(records: Iterable[str], masses: Iterable[float], methods:
     if robustness:
         for rec in records:
             kw = dict(scale=scales[rec], rate_hz=rate_hz, records_dir=records_dir)
-            cases += [Case(rec, DAMAGE_MASS_KG, METHOD_CONTROLLER, method="comp", adaptive=a, damage=d, **kw)
-                      for a, d in ((False, True), (True, False), (True, True))]
-            if DAMAGE_MASS_KG not in masses or "comp" not in methods:
-                cases.append(Case(rec, DAMAGE_MASS_KG, METHOD_CONTROLLER, method="comp", **kw))
-            for v in PERTURBED:
-                cases += [Case(rec, PERTURBED_MASS_KG, METHOD_CONTROLLER, method=meth, plant=v, **kw)
-                          for meth in ("paper", "iter")]
+            if "comp" in methods:
+                cases += [Case(rec, DAMAGE_MASS_KG, METHOD_CONTROLLER, method="comp", adaptive=a, damage=d, **kw)
+                          for a, d in ((False, True), (True, False), (True, True))]
+                if DAMAGE_MASS_KG not in masses:
+                    cases.append(Case(rec, DAMAGE_MASS_KG, METHOD_CONTROLLER, method="comp", **kw))
+            if "iter" in methods:
+                for v in PERTURBED:
+                    cases += [Case(rec, PERTURBED_MASS_KG, METHOD_CONTROLLER, method=meth, plant=v, **kw)
+                              for meth in ("paper", "iter")]
     return cases
 
 

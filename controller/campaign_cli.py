@@ -125,6 +125,9 @@ def _add_campaign(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robustness", action="store_true",
                    help="with comp/iter: add specimen damage at 7.5 t (fixed and adaptive feedforward) and "
                         "the perturbed plants at 10 t (8 Hz specimen, bulk modulus -30 %%, 60 Hz valve with 3 ms)")
+    p.add_argument("--update", action="store_true",
+                   help="keep the runs of OUT/summary.json that this campaign does not repeat, replace those "
+                        "it does (same record, mass, controller, method and set-up), and recompute the tables")
 
 
 def _ensure_out_dir(out: Path) -> None:
@@ -164,6 +167,8 @@ def _campaign(args: argparse.Namespace) -> int:
     if any(m < 0 for m in masses):
         raise ValueError("--masses: a specimen mass must be >= 0 kg")
     _ensure_out_dir(args.out)
+    if args.update and not (args.out / "summary.json").exists():
+        raise ValueError(f"--update: {args.out / 'summary.json'} does not exist")
     kinds = _parse_list(args.controllers, _controllers(), "--controllers", allowed=_controllers())
     executor = executor_from_args(args)
     t0 = time.perf_counter()
@@ -188,12 +193,39 @@ def _campaign(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     if not rows:
         raise ValueError(f"every one of the {len(cases)} runs failed (causes above); {args.out} left as it was")
-    write_outputs(rows, scales, args.out, wall, figures=not args.no_figures, rate_hz=args.rate_hz)
-    print(f"campaign done in {wall:.1f} s; wrote {args.out}/summary.json, {args.out}/tables.md")
+    if args.update:
+        rows, scales, wall_before = merge_runs(args.out / "summary.json", rows, scales)
+        wall += wall_before
+    write_outputs(rows, scales, args.out, wall, figures=not args.no_figures, rate_hz=args.rate_hz,
+                  keep_figures=args.update)
+    print(f"campaign done in {time.perf_counter() - t0:.1f} s; wrote {args.out}/summary.json, {args.out}/tables.md")
     if len(rows) < len(cases):
         print(f"campaign: {len(cases) - len(rows)} of {len(cases)} runs failed (causes above)", flush=True)
         return 1
     return 0
+
+
+def run_key(r: dict) -> tuple:
+    """What makes two summary rows runs of the same case."""
+    return (r["record"], r["mass_kg"], r["controller"], r.get("method", "paper"), r.get("plant", "committed"),
+            r.get("inner", "paper"), bool(r.get("adaptive")), bool(r.get("damage")), bool(r.get("cold_start")))
+
+
+def merge_runs(summary_path: Path, rows: list[dict], scales: dict) -> tuple[list[dict], dict]:
+    """The rows of an earlier ``summary.json`` that ``rows`` do not repeat, then ``rows``;
+    the merged record scales; and the earlier file's ``campaign_wall_s``, which the merged
+    file adds this run's to."""
+    if not summary_path.exists():
+        raise ValueError(f"--update: {summary_path} does not exist")
+    try:
+        old = json.loads(summary_path.read_text())
+        kept = old["runs"] + old.get("cold_start_runs", [])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"--update: {summary_path} is not a campaign summary ({exc})") from None
+    new = {run_key(r) for r in rows}
+    # The file holds null where a figure is NaN (json_safe); the tables expect NaN back.
+    kept = [{k: float("nan") if v is None else v for k, v in r.items()} for r in kept if run_key(r) not in new]
+    return kept + rows, {**old.get("scales", {}), **scales}, float(old.get("campaign_wall_s") or 0.0)
 
 
 def acceptance(all_rows: list[dict]) -> dict:
@@ -313,7 +345,7 @@ def _acceptance_md(acc: dict) -> str:
 
 
 def write_outputs(rows: list[dict], scales: dict, out: Path, wall_s: float, figures: bool = True,
-                  rate_hz: float = 1000.0) -> dict:
+                  rate_hz: float = 1000.0, keep_figures: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     from controller.accuracy.acceptance import accuracy_acceptance, accuracy_md, is_main
     traces = {(r["record"], r["mass_kg"], r["controller"], r.get("cold_start", False)): r.pop("traces")
@@ -339,9 +371,18 @@ def write_outputs(rows: list[dict], scales: dict, out: Path, wall_s: float, figu
     if figures:
         made = _figures(paper_rows + cold_rows, traces, out, 1.0 / rate_hz) if paper_rows else []
         made += _method_figures(rows, out, is_main)
+        if keep_figures:   # --update: the figures of the runs it kept (no traces in summary.json) stay
+            made = _listed_figures(out / "tables.md", made + sorted(p for p in out.glob("fig*.png") if p not in made))
         md += ["### Figures", ""] + [f"![{p.stem}]({p.name})" for p in made]
     (out / "tables.md").write_text("\n".join(md) + "\n")
     return summary
+
+
+def _listed_figures(tables_md: Path, figures: list[Path]) -> list[Path]:
+    """``figures`` in the order an earlier tables.md lists them, the new ones last."""
+    text = tables_md.read_text() if tables_md.exists() else ""
+    order = {p: text.find(f"]({p.name})") for p in figures}
+    return sorted(figures, key=lambda p: (order[p] < 0, order[p]))
 
 
 def _method_figures(rows, out: Path, is_main) -> list[Path]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from controller.accuracy.seeds import run_seed
@@ -60,3 +61,31 @@ def test_robustness_cases_cover_damage_and_perturbed_plants():
     assert {(c.adaptive, c.damage) for c in cases if c.damage or c.adaptive} == {(False, True), (True, False),
                                                                                    (True, True)}
     assert {c.plant for c in cases} == {"committed", "specimen-8hz", "bulk-70pct", "valve-60hz-3ms"}
+
+
+def test_robustness_cases_follow_the_methods_run():
+    comp = build_method_cases(["taft"], [0.0], ["comp"], {"taft": 1.0}, 1000.0, None, robustness=True)
+    assert {c.plant for c in comp} == {"committed"} and any(c.damage for c in comp)
+    assert any(c.mass_kg == 7500.0 and not c.damage and not c.adaptive for c in comp)   # the damage's reference
+    it = build_method_cases(["taft"], [0.0], ["iter"], {"taft": 1.0}, 1000.0, None, robustness=True)
+    assert not any(c.damage or c.adaptive for c in it) and {c.plant for c in it} > {"committed"}
+
+
+def test_update_replaces_the_repeated_runs_and_keeps_the_others(tmp_path):
+    from controller.campaign_cli import merge_runs
+
+    def row(rec, method, nrms, **kw):
+        return {"record": rec, "mass_kg": 0.0, "controller": "mrac+tvc", "method": method, "nrms_time_pct": nrms, **kw}
+
+    old = {"runs": [row("taft", "paper", 5.0), row("taft", "comp", 2.0), row("taft", "comp", 3.0, damage=True)],
+           "cold_start_runs": [row("taft", "paper", 9.0, cold_start=True, convergence_s=None)],
+           "scales": {"taft": 1.0, "kobe": 0.77}, "campaign_wall_s": 900.0}
+    (tmp_path / "summary.json").write_text(json.dumps(old))
+    rows, scales, wall_s = merge_runs(tmp_path / "summary.json", [row("taft", "comp", 1.0)], {"taft": 1.0})
+    assert sorted((r["method"], bool(r.get("damage")), bool(r.get("cold_start")), r["nrms_time_pct"]) for r in rows) == [
+        ("comp", False, False, 1.0), ("comp", True, False, 3.0), ("paper", False, False, 5.0), ("paper", False, True, 9.0)]
+    assert scales == {"taft": 1.0, "kobe": 0.77} and wall_s == 900.0
+    assert np.isnan(next(r for r in rows if r.get("cold_start"))["convergence_s"])   # null read back as NaN
+    (tmp_path / "summary.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="is not a campaign summary"):
+        merge_runs(tmp_path / "summary.json", [], {})
