@@ -92,6 +92,11 @@ class FlowLinearised(Controller):
         self.supply_pressure_pa = float(supply_pressure_pa)
         self.min_root = float(min_root)
         self.lead_samples = lead_s / inner.dt_s
+        self.set_forecast(dp_forecast_pa)
+
+    def set_forecast(self, dp_forecast_pa: np.ndarray | None) -> None:
+        """The forecast load pressure [Pa] of every sample of the next motion loaded (None:
+        use the measured Delta-P as it is)."""
         self._forecast = None if dp_forecast_pa is None else np.ascontiguousarray(dp_forecast_pa, dtype=float)
 
     def load(self, desired_acc_m_s2: np.ndarray) -> None:

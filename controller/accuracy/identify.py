@@ -45,4 +45,13 @@ def identify(controller: Controller, driver: Driver, params: IdentifyParams, rat
     return frf, res
 
 
+def pressure_response(run: RunResult, params: IdentifyParams, rate_hz: float,
+                      provenance: dict | None = None) -> FrequencyResponse:
+    """The response from the drive to the measured load pressure (Delta-P) of the
+    identification run ``run``, for the flow linearisation's forecast
+    (:func:`controller.accuracy.flowlin.pressure_forecast`)."""
+    return estimate_h1(identification_signal(params, rate_hz), run.dp_pa, rate_hz, params.segment_s,
+                       {**(provenance or {}), "output": "dp_pa"})
+
+
 DriverFactory = Callable[[int], Driver]

@@ -26,8 +26,8 @@ from functools import lru_cache
 import numpy as np
 
 from controller.accuracy.flowlin import FlowLinearised, pressure_forecast
-from controller.accuracy.frf import FrequencyResponse, estimate_h1
-from controller.accuracy.identify import identification_signal, identify
+from controller.accuracy.frf import FrequencyResponse
+from controller.accuracy.identify import identify, pressure_response
 from controller.accuracy.inverse import compensate
 from controller.accuracy.iterate import iterate
 from controller.accuracy.params import AccuracyParams, load_accuracy_params
@@ -127,9 +127,7 @@ def identify_setup(controller: str, mass_kg: float, plant: str, inner: str, rate
             "flow_linearised": flow_lin}
     frf, res = identify(flow_linearised(ctrl, params) if flow_lin else ctrl, make_driver(case, seed),
                         params.identification, rate_hz, prov)
-    dp = estimate_h1(identification_signal(params.identification, rate_hz), res.dp_pa, rate_hz,
-                     params.identification.segment_s, {**frf.provenance, "output": "dp_pa"})
-    return frf, dp
+    return frf, pressure_response(res, params.identification, rate_hz, frf.provenance)
 
 
 def run_method(case, motion=None, params: AccuracyParams | None = None) -> dict:
