@@ -99,3 +99,13 @@ def test_flow_linearised_loop_behaves_as_the_loop_on_a_linear_orifice():
 
     assert diff(lin) < 0.5 * diff(raw)
     assert diff(fc) < 0.5 * diff(lin)
+
+
+def test_damage_bound_without_a_switch_is_the_campaigns_fixed_inverse_damage_case():
+    """The oracle study shares the campaign's damage set-up: switched never, it is that run."""
+    from controller.accuracy.damage_bound import oracle_nrms_pct
+    from controller.campaign import Case, record_scales, run_one
+
+    scale = record_scales(["nacc1"], 1000.0, None, 10000.0)["nacc1"]
+    row = run_one(Case("nacc1", 7500.0, "mrac+tvc", scale, method="comp", damage=True))
+    assert oracle_nrms_pct("nacc1", lag_s=1e3) == pytest.approx(row["nrms_time_pct"], rel=1e-12)
