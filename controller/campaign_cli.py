@@ -193,14 +193,15 @@ def _campaign(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     if not rows:
         raise ValueError(f"every one of the {len(cases)} runs failed (causes above); {args.out} left as it was")
+    n_ok = len(rows)
     if args.update:
         rows, scales, wall_before = merge_runs(args.out / "summary.json", rows, scales)
         wall += wall_before
     write_outputs(rows, scales, args.out, wall, figures=not args.no_figures, rate_hz=args.rate_hz,
                   keep_figures=args.update)
     print(f"campaign done in {time.perf_counter() - t0:.1f} s; wrote {args.out}/summary.json, {args.out}/tables.md")
-    if len(rows) < len(cases):
-        print(f"campaign: {len(cases) - len(rows)} of {len(cases)} runs failed (causes above)", flush=True)
+    if n_ok < len(cases):
+        print(f"campaign: {len(cases) - n_ok} of {len(cases)} runs failed (causes above)", flush=True)
         return 1
     return 0
 
@@ -211,7 +212,7 @@ def run_key(r: dict) -> tuple:
             r.get("inner", "paper"), bool(r.get("adaptive")), bool(r.get("damage")), bool(r.get("cold_start")))
 
 
-def merge_runs(summary_path: Path, rows: list[dict], scales: dict) -> tuple[list[dict], dict]:
+def merge_runs(summary_path: Path, rows: list[dict], scales: dict) -> tuple[list[dict], dict, float]:
     """The rows of an earlier ``summary.json`` that ``rows`` do not repeat, then ``rows``;
     the merged record scales; and the earlier file's ``campaign_wall_s``, which the merged
     file adds this run's to."""
