@@ -14,7 +14,10 @@ The JSON written to ``--out`` has ``rates -> {"1000": {...}, "2000": {...}}`` wi
 ``wake_p50_us``, ``wake_p99_us``, ``wake_max_us``, ``compute_p50_us``, ``compute_p99_us``,
 ``compute_max_us`` (the cycle's own work: checks, controller, command, recording row,
 telemetry), ``plant_step_p99_us`` (the in-process plant's step inside the driver read,
-reported apart), ``cycle_compute_p99_us`` (both together), ``period_p99_us``, ``overruns``,
+reported apart), ``cycle_compute_p99_us`` (both together), ``compute_back_to_back_p50_us``
+/ ``compute_back_to_back_p99_us`` (the same cycles run back to back on the lockstep clock:
+the cost of the work itself with warm caches, beside its cost after each timer sleep on a
+shared host), ``period_p99_us``, ``overruns``,
 ``cycles``, ``overruns_per_10k``, ``cyclictest_p50_us``, ``cyclictest_p99_us``,
 ``cyclictest_max_us`` and ``ratio_p99`` (ours / cyclictest's; the target is <= 1.5).
 
@@ -71,9 +74,11 @@ def _percentiles_us(values_ns: np.ndarray) -> tuple[float, float, float]:
 
 def measure_loop(rate_hz: int, seconds: float, priority: int, controller: str, mass_kg: float,
                  cpu: int | None, record: bool, out_dir: Path,
-                 operator_load: bool = False) -> dict[str, Any]:
-    """Run the service loop (timer clock) with the real controller; the raw timing samples
-    [ns] of its RUNNING cycles and its counters."""
+                 operator_load: bool = False, clock: str = "timer") -> dict[str, Any]:
+    """Run the service loop (timer clock, or ``lockstep``: the same cycles back to back, no
+    wait between them) with the real controller; the raw timing samples [ns] of its RUNNING
+    cycles and its counters."""
+    lockstep = clock == "lockstep"
     import structlog
 
     from controller.service.config import parse_config
@@ -82,7 +87,8 @@ def measure_loop(rate_hz: int, seconds: float, priority: int, controller: str, m
 
     n = int(seconds * rate_hz)
     cfg = parse_config({
-        "loop": {"rate_hz": rate_hz, "clock": "timer", "sched_fifo_priority": priority,
+        "loop": {"rate_hz": rate_hz, "clock": clock,
+                 "sched_fifo_priority": 0 if lockstep else priority,
                  "cpu_affinity": [cpu] if cpu is not None else [], "mlockall": True,
                  "stats_window": max(64, n + rate_hz), "max_consecutive_overruns": 1000},
         "driver": {"backend": "sim", "sim": {"specimen_mass_kg": mass_kg}},
@@ -113,12 +119,17 @@ def measure_loop(rate_hz: int, seconds: float, priority: int, controller: str, m
             core.handle("start")
             timing = core.loop.timing
             core.loop.post("clear_timing").wait(5.0)  # only RUNNING cycles count
-            time.sleep(seconds)
+            if lockstep:
+                deadline = time.monotonic() + 60.0 + 20 * seconds
+                while timing.cycles < n and time.monotonic() < deadline:
+                    time.sleep(0.01)
+            else:
+                time.sleep(seconds)
             # The loop keeps cycling while the rings are copied: cut them to the cycles all
             # of them hold (the window is longer than the run, so index i is cycle i in each).
             rings = [r.values_ns() for r in (timing.wake_latency, timing.compute, timing.read,
                                              timing.period)]
-            m = min(r.size for r in rings)
+            m = min(min(r.size for r in rings), n) if lockstep else min(r.size for r in rings)
             wake_ns, compute_ns, read_ns, period_ns = (r[:m] for r in rings)
             out = {"wake_ns": wake_ns, "compute_ns": compute_ns, "read_ns": read_ns,
                    "period_ns": period_ns, "overruns": timing.overruns,
@@ -239,11 +250,19 @@ def measure_rate(rate_hz: int, args: argparse.Namespace, out_dir: Path) -> dict[
     _, cc99, _ = _percentiles_us(cycle_comp)
     _, r99, _ = _percentiles_us(read)
     _, p99, pmax = _percentiles_us(per)
+    print(f"bench loop: {rate_hz} Hz, the same cycles back to back (lockstep clock) ...",
+          file=sys.stderr)
+    b2b = measure_loop(rate_hz, min(args.seconds, 5.0), 0, args.controller, args.mass_kg,
+                       args.cpu, args.record, out_dir, clock="lockstep")
+    b50, b99, _ = _percentiles_us(b2b["compute_ns"] - b2b["read_ns"])
     warnings = sorted({w for o in ours for w in o["rt_warnings"]})
     row: dict[str, Any] = {
         "wake_p50_us": w50, "wake_p99_us": w99, "wake_max_us": wmax,
         "compute_p50_us": c50, "compute_p99_us": c99, "compute_max_us": cmax,
         "plant_step_p99_us": r99, "cycle_compute_p99_us": cc99,
+        # The same work with no wait between cycles (warm caches, no wake-up): what the
+        # cycle costs by itself, beside what it costs after the timer's sleep on this host.
+        "compute_back_to_back_p50_us": b50, "compute_back_to_back_p99_us": b99,
         "period_p99_us": p99, "period_max_us": pmax,
         "overruns": int(sum(o["overruns"] for o in ours)),
         "cycles": int(sum(o["cycles"] for o in ours)),
@@ -301,6 +320,7 @@ def _run(args: argparse.Namespace) -> int:
               f"{row.get('cyclictest_p99_us', float('nan')):.1f} us, ratio "
               f"{'n/a' if ratio is None else format(ratio, '.2f')}), compute p99 "
               f"{row['compute_p99_us']:.1f} us (plant step p99 {row['plant_step_p99_us']:.1f} us "
-              f"apart), overruns {row['overruns']} of {row['cycles']}")
+              f"apart; back to back p99 {row['compute_back_to_back_p99_us']:.1f} us), "
+              f"overruns {row['overruns']} of {row['cycles']}")
     print(f"wrote {out}")
     return 0

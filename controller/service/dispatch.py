@@ -124,6 +124,7 @@ class Dispatcher:
         rec = self.recordings.pop(serial, None)
         ev = {"run_id": self.run_ids.pop(serial, ""), **ev}
         if rec is not None:
+            ev.setdefault("recording", str(rec.path))
             rec.event(ev)
             rec.close(end_reason=ev.get("end_reason", ""),
                       trips_json=views.finite(ev.get("trips", [])),

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import queue
 import sys
+
+import numpy as np
 import threading
 import time
 from typing import Any, Callable
@@ -33,6 +35,8 @@ from controller.service.clocks.realtime import apply_realtime
 from controller.service import loop_status
 from controller.service.lifecycle import MOVING, Lifecycle, State
 from controller.service.mailbox import Refused, Request, RequestHandling, Run, Swap
+from controller.service.cycle import patch_row, running_cycle, warm_up
+from controller.service.recorder import VALVE_MODE_CODES
 from controller.service.recording_rows import SLOT_WIDTH, RowWriter
 from controller.service.rings import SpscRing
 from controller.service.supervisor import (Cause, SafetyActions, StopRamp, Supervisor, Tier,
@@ -65,9 +69,13 @@ class ControlLoop(RequestHandling):
                  max_consecutive_overruns: int = 10, read_timeout_s: float = 0.0,
                  stats_window: int = 16384, stop_ramp_s: float = 2.0,
                  stop_settle_s: float = 0.25, post_trip_s: float = 1.0,
-                 interlock_action: str = "hold", telemetry_rate_hz: float = 50.0):
+                 interlock_action: str = "hold", telemetry_rate_hz: float = 50.0,
+                 compiled_cycle: bool = True):
         self.driver = driver
         self.supervisor = supervisor
+        #: Ordinary run cycles take the compiled path (controller.service.cycle); False runs
+        #: every cycle through the Python body (the reference it is compared with).
+        self.compiled_cycle = compiled_cycle
         self.rate_hz = int(rate_hz)
         self.clock = clock if isinstance(clock, ClockPolicy) else make_clock(clock, rate_hz, spin_us)
         self.rt = (sched_fifo_priority, tuple(cpu_affinity), mlockall)
@@ -89,6 +97,8 @@ class ControlLoop(RequestHandling):
         self.record_ring = SpscRing(max(4096, int(RECORD_RING_S * self.rate_hz)), SLOT_WIDTH)
         self.rows = RowWriter(self.record_ring,
                               wait_for_writer_s=60.0 if self.clock.simulated else 0.0)
+        self._scratch_row = np.empty(SLOT_WIDTH)
+        warm_up(supervisor)
         self.cycle = 0
         self.hydraulics_off = False
         self.run: Run | None = None
@@ -197,7 +207,12 @@ class ControlLoop(RequestHandling):
             sample, err = self._read()
             read_ns = mono() - r0
             wake = clock.sampled(wake)
-            self._body(sample, err, wake)
+            run = self.run
+            if (err is None and sample is not None and run is not None and run.compiled
+                    and self.lifecycle.state in MOVING and not self.ramp.recentring):
+                self._compiled_body(run, sample, wake)
+            else:
+                self._body(sample, err, wake)
             end = mono()
             self._account(wake - clock.prev_wake_ns, clock.latency_ns(wake), end - wake,
                           0 if clock.paced_by_read else read_ns)
@@ -272,18 +287,65 @@ class ControlLoop(RequestHandling):
         if wake_ns >= self._next_tel_ns:
             self._telemetry(s, u, a_ref, wake_ns)
 
+    def _compiled_body(self, run: Run, s: Any, wake_ns: int) -> None:
+        """:meth:`_body` for the ordinary cycle of a run: the controller step, the checks and
+        the recording row in one compiled call (:mod:`controller.service.cycle`); then the
+        same write, safety actions and bookkeeping as :meth:`_body`."""
+        self.cycle += 1
+        ctrl = run.controller
+        sup = self.supervisor
+        rows = self.rows
+        record = rows.active
+        row = rows.claim_row() if record else self._scratch_row
+        state_code = self.lifecycle.state.code
+        latched = sup.latched
+        u, a_ref, flags = running_cycle(
+            ctrl._s, ctrl._c, ctrl._desired, ctrl.k, ctrl.preview_samples, self.ramp.ref_scale,
+            s.t_s, s.disp_m, s.acc_m_s2, s.dp_pa, s.seq, s.valid, sup.kernel_state, sup._lim,
+            sup._disp_ring, latched, row, record, run.serial, wake_ns * 1e-9, run.rows,
+            state_code, VALVE_MODE_CODES[self.driver.mode.value], self.hydraulics_off)
+        ctrl.k += 1
+        tier = sup.judged(flags, s, u, a_ref)
+        self.last_sample = s
+        if tier is Tier.INTERLOCK:
+            self._interlock(0, "")
+        else:
+            try:
+                self.driver.write(u)
+            except Exception as exc:
+                if sup.external(Cause.DRIVER, sup.last_t_s, f"write failed: {exc}"):
+                    self._interlock(0, "")
+            if tier is Tier.PROGRAM_STOP:
+                self._program_stop(",".join(cause_names(sup.latched)))
+        self.last_u = u
+        self.last_a_ref = a_ref
+        if record:
+            if sup.latched != latched or self.lifecycle.state.code != state_code:
+                patch_row(row, self.lifecycle.state.code, sup.latched,
+                          VALVE_MODE_CODES[self.driver.mode.value], self.hydraulics_off)
+            rows.filled(row)
+            self._check_backlog()
+        run.rows += 1
+        self._advance_run(run)
+        if wake_ns >= self._next_tel_ns:
+            self._telemetry(s, u, a_ref, wake_ns)
+
+    def _check_backlog(self) -> None:
+        rows = self.rows
+        if rows.backlog:
+            rows.backlog = False
+            sup = self.supervisor
+            if sup.external(Cause.RECORDER, sup.last_t_s, "recording reader a whole ring "
+                            "behind (no row lost)", ring_rows=rows.ring.capacity):
+                self._program_stop("recorder")
+
     def _record(self, run: Run, s: Any, a_ref: float, u: float, wake_ns: int) -> None:
         rows = self.rows
         if rows.active:
             rows.write(s, wake_ns, run.rows, a_ref, self.ramp.ref_scale, u,
                        self.lifecycle.state.code, self.supervisor, self.driver.mode.value,
                        self.hydraulics_off, run.controller)
-            if rows.backlog:
-                rows.backlog = False
-                sup = self.supervisor
-                if sup.external(Cause.RECORDER, sup.last_t_s, "recording reader a whole ring "
-                                "behind (no row lost)", ring_rows=rows.ring.capacity):
-                    self._program_stop("recorder")
+            self._check_backlog()
         run.rows += 1
 
     def _advance_run(self, run: Run) -> None:

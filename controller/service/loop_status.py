@@ -12,8 +12,11 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from numba import njit
+
 from controller.service.lifecycle import State
 from controller.service.shm import SeqBlock
+from controller.service.supervisor import S_STOP, S_VEL
 
 FIELDS: tuple[str, ...] = (
     "state_code", "cycle", "safety_flags", "safety_latched", "velocity_m_s",
@@ -22,6 +25,8 @@ FIELDS: tuple[str, ...] = (
     "driver_open")
 
 _STATE_OF_CODE = {s.code: s for s in State}
+# _write below stores the fields by position, in this order.
+assert FIELDS.index("seq") == 12 and FIELDS.index("driver_open") == 19 and len(FIELDS) == 20
 
 
 def new_block() -> SeqBlock:
@@ -30,35 +35,49 @@ def new_block() -> SeqBlock:
     return block
 
 
+@njit(cache=True)
+def _write(seq, v, state_code, cycle, flags, latched, vel, stop, hyd_off, have, t_s, d, a, p,
+           seq_no, u, scale, serial, k, n, rows, drv_open):
+    seq[0] += 1
+    v[0] = state_code
+    v[1] = cycle
+    v[2] = flags
+    v[3] = latched
+    v[4] = vel
+    v[5] = stop
+    v[6] = hyd_off
+    v[7] = have
+    if have:
+        v[8] = t_s
+        v[9] = d
+        v[10] = a
+        v[11] = p
+        v[12] = seq_no
+    v[13] = u
+    v[14] = scale
+    v[15] = serial
+    v[16] = k
+    v[17] = n
+    v[18] = rows
+    v[19] = drv_open
+    seq[0] += 1
+
+
 def publish(block: SeqBlock, loop: Any) -> None:
-    """Write the loop's current figures (loop thread; a few microseconds, never per cycle)."""
-    v = block.begin()
-    i = block.index
+    """Write the loop's current figures (loop thread; compiled, about a microsecond)."""
     sup = loop.supervisor
     s = loop.last_sample
     run = loop.run
-    v[i["state_code"]] = loop.lifecycle.state.code
-    v[i["cycle"]] = loop.cycle
-    v[i["safety_flags"]] = sup.flags
-    v[i["safety_latched"]] = sup.latched
-    v[i["velocity_m_s"]] = sup.velocity_m_s
-    v[i["predicted_stop_m"]] = sup.predicted_stop_m
-    v[i["hydraulics_off"]] = loop.hydraulics_off
-    v[i["have_sample"]] = s is not None
-    if s is not None:
-        v[i["t_s"]], v[i["disp_m"]], v[i["acc_m_s2"]], v[i["dp_pa"]], v[i["seq"]] = (
-            s.t_s, s.disp_m, s.acc_m_s2, s.dp_pa, s.seq)
-    v[i["valve_cmd_v"]] = loop.last_u
-    v[i["ref_scale"]] = loop.ramp.ref_scale
+    st = sup.kernel_state
+    have = s is not None
+    t_s, d, a, p, seq_no = (s.t_s, s.disp_m, s.acc_m_s2, s.dp_pa, s.seq) if have else (0.0,) * 5
     if run is not None:
-        v[i["run_serial"]] = run.serial
-        v[i["run_k"]] = run.controller.k
-        v[i["run_n_samples"]] = run.controller.n_samples
-        v[i["run_rows"]] = run.rows
+        serial, k, n, rows = run.serial, run.controller.k, run.controller.n_samples, run.rows
     else:
-        v[i["run_serial"]] = 0
-    v[i["driver_open"]] = loop.driver.is_open
-    block.end()
+        serial = k = n = rows = 0
+    _write(block._seq, block.values, loop.lifecycle.state.code, loop.cycle, sup.flags,
+           sup.latched, st[S_VEL], st[S_STOP], loop.hydraulics_off, have, t_s, d, a, p,
+           seq_no, loop.last_u, loop.ramp.ref_scale, serial, k, n, rows, loop.driver.is_open)
 
 
 def state_of(block: SeqBlock) -> State:

@@ -20,6 +20,7 @@ import numpy as np
 
 from controller.recentre import recentre_for
 from controller.service import loop_status
+from controller.service.cycle import compiled_controller
 from controller.service.lifecycle import (MOVING, IllegalTransition, State, check_command,
                                           command_transitions)
 from controller.service.supervisor import Cause, Supervisor, cause_names
@@ -79,6 +80,8 @@ class Run:
     recording: RecordingTicket | None
     meta: dict = field(default_factory=dict)
     serial: int = 0
+    #: The controller steps as the compiled cycle does (controller.service.cycle).
+    compiled: bool = False
     end_reason: str = ""
     start_cycle: int = 0
     rows: int = 0
@@ -204,6 +207,7 @@ class RequestHandling:
             self.driver.open()
             self.supervisor.reset()
             self.last_sample = None
+        run.compiled = self.compiled_cycle and compiled_controller(run.controller)
         self.supervisor.begin_moving()
         self.driver.enable()
         self.run = run

@@ -100,12 +100,20 @@ class RowWriter:
         self.backlog = False
         self.overflowed = 0
 
+    def claim_row(self) -> np.ndarray:
+        """The slot for this cycle's row (the previous row is published first); the caller
+        fills it and hands it back with :meth:`filled`."""
+        if self._claimed or self._row is not None:
+            self._publish()
+        return self._slot()
+
+    def filled(self, row: np.ndarray) -> None:
+        self._row = row
+
     def write(self, s: Any, wall_ns: int, row_no: int, a_ref: float, scale: float, u: float,
               state_code: int, sup: Any, valve_mode: str, hydraulics_off: bool,
               controller: Any) -> None:
-        if self._claimed or self._row is not None:
-            self._publish()
-        row = self._slot()
+        row = self.claim_row()
         if s is not None:
             _fill_row(row, self.serial, sup.kernel_state, True, s.t_s, s.disp_m, s.acc_m_s2,
                       s.dp_pa, s.seq, s.valid, wall_ns * 1e-9, row_no, a_ref, scale, u,

@@ -398,6 +398,15 @@ class Supervisor:
             return Tier.NONE
         return self._raise(flags, t_s, valve_cmd_v, a_ref_m_s2, sample)
 
+    def judged(self, flags: int, sample: Any, valve_cmd_v: float, a_ref_m_s2: float) -> Tier:
+        """:meth:`step` for a cycle whose checks the compiled cycle already ran
+        (:mod:`controller.service.cycle`): ``flags`` are what they returned."""
+        self._cycle += 1
+        self.flags = flags
+        if not flags & ~self.latched:
+            return Tier.NONE
+        return self._raise(flags, sample.t_s, valve_cmd_v, a_ref_m_s2, sample)
+
     def _raise(self, flags: int, t_s: float, u: float, a_ref: float, sample: Any) -> Tier:
         new = flags & ~self.latched
         if not new:

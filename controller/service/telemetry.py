@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from controller.service.lifecycle import State
 from controller.service.rings import SpscRing
@@ -108,15 +109,9 @@ _C = tuple(F[n] for n in FIELDS)
 (_T, _ST, _D, _A, _P, _U, _AD, _SC, _FL, _LA, _V, _K, _N, _OV, _CY, _RS, _NS) = _C
 
 
-def write_frame(ch: TelemetryChannel, t_s: float, state_code: int, d: float, a: float,
-                p: float, u: float, a_ref: float, scale: float, flags: int, latched: int,
-                v: float, overruns: int, cycle: int, controller: Any, run_serial: int) -> bool:
-    """Fill and publish one frame (loop thread).  False if the ring was full (dropped)."""
-    ring = ch.ring
-    j = ring.claim()
-    if j < 0:
-        return False
-    row = ring.slots[j]
+@njit(cache=True)
+def _fill_frame(row, t_s, state_code, d, a, p, u, a_ref, scale, flags, latched, v, overruns,
+                cycle, k, n_samples, run_serial, n_signals):
     row[_T] = t_s
     row[_ST] = state_code
     row[_D] = d
@@ -130,16 +125,31 @@ def write_frame(ch: TelemetryChannel, t_s: float, state_code: int, d: float, a: 
     row[_V] = v
     row[_OV] = overruns
     row[_CY] = cycle
+    row[_K] = k
+    row[_N] = n_samples
+    row[_RS] = run_serial
+    row[_NS] = n_signals
+
+
+def write_frame(ch: TelemetryChannel, t_s: float, state_code: int, d: float, a: float,
+                p: float, u: float, a_ref: float, scale: float, flags: int, latched: int,
+                v: float, overruns: int, cycle: int, controller: Any, run_serial: int) -> bool:
+    """Fill (compiled) and publish one frame (loop thread).  False if the ring was full
+    (dropped)."""
+    ring = ch.ring
+    j = ring.claim()
+    if j < 0:
+        return False
+    row = ring.slots[j]
     if controller is not None:
         n = min(len(controller.SIGNALS), MAX_SIGNALS)
-        row[_K] = controller.k
-        row[_N] = controller.n_samples
-        row[_RS] = run_serial
-        row[_NS] = n
+        _fill_frame(row, t_s, state_code, d, a, p, u, a_ref, scale, flags, latched, v,
+                    overruns, cycle, controller.k, controller.n_samples, run_serial, n)
         if n:
             controller.signals_into(row[N_FIELDS:N_FIELDS + n])
     else:
-        row[_K] = row[_N] = row[_RS] = row[_NS] = 0
+        _fill_frame(row, t_s, state_code, d, a, p, u, a_ref, scale, flags, latched, v,
+                    overruns, cycle, 0, 0, 0, 0)
     ring.publish()
     return True
 

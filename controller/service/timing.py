@@ -32,6 +32,15 @@ def _ring_add(buf, ctr, v_ns):
     ctr[_COUNT] += 1
 
 
+@njit(cache=True)
+def _account(pb, pc, lb, lc, cb, cc, rb, rc, ctr, period_ns, latency_ns, compute_ns, read_ns):
+    ctr[3] += 1  # _CYCLES
+    _ring_add(pb, pc, period_ns)
+    _ring_add(lb, lc, latency_ns)
+    _ring_add(cb, cc, compute_ns)
+    _ring_add(rb, rc, read_ns)
+
+
 class RingStats:
     """A fixed-size ring of nanosecond durations with an all-time max and count.
 
@@ -97,11 +106,9 @@ class LoopTiming:
 
     def account(self, period_ns: int, latency_ns: int, compute_ns: int, read_ns: int) -> None:
         """One cycle's durations (real-time path)."""
-        self._ctr[_CYCLES] += 1
-        self.period.add(period_ns)
-        self.wake_latency.add(latency_ns)
-        self.compute.add(compute_ns)
-        self.read.add(read_ns)
+        p, w, c, r = self.period, self.wake_latency, self.compute, self.read
+        _account(p._buf, p._ctr, w._buf, w._ctr, c._buf, c._ctr, r._buf, r._ctr, self._ctr,
+                 period_ns, latency_ns, compute_ns, read_ns)
 
     def missed(self, n: int) -> int:
         """A cycle that missed ``n`` deadlines (samples): the streak of such cycles so far."""
