@@ -460,10 +460,15 @@ def _live_text(d: dict, dt_s: float, rtf: float | None) -> tuple[str, float]:
     frac = k / n if n else 0.0
     total_s = n * dt_s
     rt = f"  {rtf:4.2f}x real time" if rtf else ""
-    text = (f"        {str(d.get('state', '?')):<8} t {float(d.get('t_s', 0.0)):6.2f}/{total_s:.2f} s "
-            f"{100 * min(frac, 1.0):3.0f}%  acc des {float(d.get('acc_des_m_s2', 0.0)):+6.3f} "
-            f"meas {float(d.get('acc_meas_m_s2', 0.0)):+6.3f} m/s^2  disp "
-            f"{1000 * float(d.get('disp_m', 0.0)):+6.1f} mm  valve {float(d.get('valve_cmd_v', 0.0)):+5.2f} V{rt}")
+
+    def num(key: str) -> float:  # null (no sample that cycle) shows as nan
+        v = d.get(key)
+        return float("nan") if v is None else float(v)
+
+    text = (f"        {str(d.get('state', '?')):<8} t {num('t_s'):6.2f}/{total_s:.2f} s "
+            f"{100 * min(frac, 1.0):3.0f}%  acc des {num('acc_des_m_s2'):+6.3f} "
+            f"meas {num('acc_meas_m_s2'):+6.3f} m/s^2  disp "
+            f"{1000 * num('disp_m'):+6.1f} mm  valve {num('valve_cmd_v'):+5.2f} V{rt}")
     return text, frac
 
 
@@ -540,7 +545,8 @@ def watch_run(op: Operator, run_id: str, console: Console, dt_s: float, deadline
         if msg is not None:
             d = msg.data
             if msg.topic == P.TOPIC_TELEMETRY:
-                last_t_s = float(d.get("t_s", last_t_s))
+                t_s = d.get("t_s")   # null in a frame of a cycle whose sample did not arrive
+                last_t_s = float(t_s) if t_s is not None else last_t_s
                 wall = time.monotonic() - t_wall0
                 text, frac = _live_text(d, dt_s, last_t_s / wall if wall > 0.5 else None)
                 console.live(text, frac)

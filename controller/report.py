@@ -116,7 +116,9 @@ def summarize_recording(rec: dict) -> dict:
     m = summarize(rec["desired_acc_m_s2"], acc, dt_s)
     m.update(samples=int(rec["t_s"].size), duration_s=float(rec["t_s"].size * dt_s),
              missing_samples=missing,
-             peak_disp_m=float(np.max(np.abs(rec["disp_m"]))),
+             # cycles without a sample record NaN (missing_samples counts them)
+             peak_disp_m=float(np.nanmax(np.abs(rec["disp_m"]))) if missing < rec["disp_m"].size
+             else float("nan"),
              peak_valve_cmd_v=float(np.max(np.abs(rec["valve_cmd_v"]))),
              complete=bool(rec["attrs"].get("complete", False)),
              end_reason=rec["attrs"].get("end_reason", "unknown"))

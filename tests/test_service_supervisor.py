@@ -84,8 +84,21 @@ def test_invalid_flag_and_out_of_range_are_interlocks():
     sup = Supervisor(limits())
     st = Stream(sup)
     st.step()
+    # an invalid channel holds for the stale limit (5 cycles here), then trips
+    n_stale = limits().stale_cycles
+    for _ in range(n_stale - 1):
+        assert st.step(valid=Valid.DISP | Valid.DP) is Tier.NONE
     assert st.step(valid=Valid.DISP | Valid.DP) is Tier.INTERLOCK
     assert sup.trips[-1].cause == "sensor_invalid"
+    # one cycle short of it, then a valid sample: no trip, the count starts again
+    sup3 = Supervisor(limits())
+    st3 = Stream(sup3)
+    st3.step()
+    for _ in range(2):
+        for _ in range(n_stale - 1):
+            assert st3.step(valid=Valid.DP) is Tier.NONE
+        assert st3.step() is Tier.NONE
+    assert not sup3.trips
     sup2 = Supervisor(limits())
     st2 = Stream(sup2)
     st2.step()

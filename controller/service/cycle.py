@@ -37,7 +37,10 @@ _C_STATE, _C_LATCH, _C_VMODE, _C_HYD = (_R + COL[n] for n in (
     "state", "safety_latched", "valve_mode", "hydraulics_off"))
 
 
-@njit(cache=True)
+# Not cached on disk: numba keys a cache on this file alone, so a cached copy would keep
+# the inlined checks and controller of an older supervisor.py or kernel.py.  Compiled once
+# per process instead, when the loop is built (warm_up), never in a cycle.
+@njit(cache=False)
 def running_cycle(cs, cc, desired, k, preview, scale, t_s, x, a, dp, seq, valid, sup_st,
                   sup_lim, sup_ring, latched, row, record, serial, wall_s, row_no, state_code,
                   valve_mode, hyd_off):

@@ -204,8 +204,8 @@ class Trip:
 
 (S_LAST_SEQ, S_HAVE_SEQ, S_LAST_T, S_STALE_N, S_SAT_N, S_STUCK0, S_STUCK1, S_STUCK2,
  S_LAST0, S_LAST1, S_LAST2, S_RING_I, S_RING_N, S_MS_ERR, S_VEL, S_STOP, S_TRACK,
- S_FLAGS) = range(18)
-N_STATE = 18
+ S_FLAGS, S_INVALID_N) = range(19)
+N_STATE = 19
 (L_DT, L_STOP_WITHIN, L_BRAKE, L_LATENCY, L_VLIM, L_ALIM, L_FLIM, L_AREA, L_SAT_V,
  L_SAT_CYC, L_TRACK, L_ALPHA, L_STALE_CYC, L_STUCK_CYC, L_STUCK_MIN, L_DISP_RANGE,
  L_ACC_RANGE, L_DP_RANGE) = range(18)
@@ -248,8 +248,18 @@ def _check(st, lim, ring, have, t_s, seq, valid, d, a, p, u, a_ref, moving):
     if not (math.isfinite(d) and math.isfinite(a) and math.isfinite(p)):
         flags |= _NAN
     elif (valid & 7) != 7:
-        flags |= _INVALID
+        # A channel without a valid value this cycle (a late or lost frame, a sensor that
+        # flags itself) holds its last one, as a missing sample does, for up to the stale
+        # limit; the other conditions keep their last value meanwhile.  One late frame on a
+        # busy bus is no reason to jolt the specimen; a channel that stays invalid is.
+        st[S_INVALID_N] += 1.0
+        if st[S_INVALID_N] >= lim[L_STALE_CYC]:
+            flags |= _INVALID
+        flags |= int(st[S_FLAGS]) & ~_INVALID
+        st[S_FLAGS] = flags
+        return flags
     else:
+        st[S_INVALID_N] = 0.0
         if abs(d) >= lim[L_DISP_RANGE] or abs(a) >= lim[L_ACC_RANGE] or abs(p) >= lim[L_DP_RANGE]:
             flags |= _RANGE
         # Velocity from the LVDT over a short window: noise / (m dt) stays small, lag m dt / 2.
@@ -448,7 +458,8 @@ _MESSAGES = {
     Cause.STALE: "no fresh sample within the stale timeout",
     Cause.STUCK: "a sensor channel is frozen while the valve is commanded",
     Cause.SENSOR_NAN: "a measurement is not finite",
-    Cause.SENSOR_INVALID: "the driver flagged a channel invalid",
+    Cause.SENSOR_INVALID: "a channel without a valid value for the stale limit (the driver "
+                          "flagged it invalid: lost or late frame, sensor error)",
     Cause.SENSOR_RANGE: "a reading is at its sensor's end of range",
 }
 
