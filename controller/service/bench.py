@@ -19,7 +19,9 @@ reported apart), ``cycle_compute_p99_us`` (both together), ``compute_back_to_bac
 the cost of the work itself with warm caches, beside its cost after each timer sleep on a
 shared host), ``period_p99_us``, ``overruns``,
 ``cycles``, ``overruns_per_10k``, ``cyclictest_p50_us``, ``cyclictest_p99_us``,
-``cyclictest_max_us`` and ``ratio_p99`` (ours / cyclictest's; the target is <= 1.5).
+``cyclictest_max_us``, ``cyclictest_late_by_a_period_per_10k`` (how often cyclictest woke a
+whole period late: the host's own share of any loop's overruns) and ``ratio_p99`` (ours /
+cyclictest's; the target is <= 1.5).
 
 ``--operator-load`` runs the same while a separate process keeps 20 clients polling
 ``status`` and 5 telemetry subscribers that never read (:mod:`controller.service.bench_load`)
@@ -274,6 +276,11 @@ def measure_rate(rate_hz: int, args: argparse.Namespace, out_dir: Path) -> dict[
         row["operator_load"] = [o["operator_load"] for o in ours]
     row["overruns_per_10k"] = 1e4 * row["overruns"] / max(1, row["cycles"])
     stats = histogram_percentiles(ct_counts, ct_overflows)
+    # The reference for the overrun count: how often cyclictest itself woke a whole period
+    # late, i.e. how often this host alone would make any loop at this rate miss a deadline.
+    period_us = 1e6 / rate_hz
+    late = sum(c for b, c in ct_counts.items() if b >= period_us) + ct_overflows
+    row["cyclictest_late_by_a_period_per_10k"] = 1e4 * late / max(1, stats["samples"])
     row.update(cyclictest_p50_us=stats["p50_us"], cyclictest_p99_us=stats["p99_us"],
                cyclictest_max_us=ct_max, cyclictest_samples=stats["samples"],
                cyclictest_command=ct_cmd)
