@@ -29,7 +29,8 @@ def shared_dir() -> Path:
 
 @pytest.fixture
 def operator_service(tmp_path):
-    """make(sections, timeout_s=10) -> (client, core): a ServiceCore behind a real
+    """make(sections, timeout_s=10, **core_kwargs) -> (client, core): a ServiceCore (with
+    ``core_kwargs``, e.g. a driver_factory) behind a real
     OperatorServer on 127.0.0.1 (OS-chosen ports), the wiring of `shaketable serve`.
 
     ``sections`` is the service configuration (recording and operator sections are filled
@@ -47,11 +48,11 @@ def operator_service(tmp_path):
     any_port = "tcp://127.0.0.1:*"
     opened = []
 
-    def make(sections: dict, timeout_s: float = 10.0):
+    def make(sections: dict, timeout_s: float = 10.0, **core_kwargs):
         cfg = parse_config({"recording": {"dir": str(tmp_path / f"runs{len(opened)}")},
                             "operator": {"command_endpoint": any_port, "telemetry_endpoint": any_port},
                             **sections})
-        core = ServiceCore(cfg)
+        core = ServiceCore(cfg, **core_kwargs)
         server = OperatorServer(core, dataclasses.replace(cfg.operator))
         core.on_event, core.on_telemetry = server.on_event, server.on_telemetry
         core.start()

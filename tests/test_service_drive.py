@@ -103,6 +103,7 @@ def test_iterate_against_the_service_reduces_the_error_as_the_offline_iteration(
     from controller.accuracy.iterate import iterate
     from controller.accuracy.methods import build_case_controller, make_driver, play
     from controller.accuracy.params import load_accuracy_params
+    from controller.accuracy.seeds import run_seed
     from controller.campaign import Case
     from controller.cli import main
 
@@ -128,9 +129,91 @@ def test_iterate_against_the_service_reduces_the_error_as_the_offline_iteration(
     assert served[2] < served[1] < served[0]
     assert len(list((records / "drives").glob("drive_*.h5"))) == 3
 
-    # Offline: the same update function on the same plant and sensor seed.
+    # Every run drew fresh sensor noise, seeded as the offline iteration seeds its runs.
+    seeds = [read_recording(p)["attrs"]["seed"] for p in sorted((tmp_path / "runs0").glob("*.h5"))]
+    assert seeds == [run_seed("nacc1", MASS_KG, "iter", k) for k in range(3)]
+
+    # Offline: the same update function on the same plant and the same fresh seeds.
     ctrl = build_case_controller(Case("nacc1", MASS_KG, KIND, rate_hz=RATE_HZ))
-    run = lambda drive, k: play(ctrl, drive, make_driver(case, seed), False).acc_m_s2  # noqa: E731
+
+    def run(drive, k):
+        return play(ctrl, drive, make_driver(case, run_seed("nacc1", MASS_KG, "iter", k)), False).acc_m_s2
+
     offline = iterate(desired(), frf, run, params.inverse,
                       dataclasses.replace(params.iteration, iterations=2)).nrms_pct
-    np.testing.assert_allclose(served, offline, rtol=0.05)
+    np.testing.assert_allclose(served, offline, rtol=1e-9)
+
+
+def _short_motion() -> list[float]:
+    t = np.arange(3000) / RATE_HZ
+    return (0.5 * np.sin(2 * np.pi * 2.0 * t) * np.sin(np.pi * t / t[-1]) ** 2).tolist()
+
+
+def _run_to_end(client, **load_args) -> dict:
+    from controller.accuracy.service_runs import run_on_service
+    return run_on_service(client, {"controller": KIND, **load_args}, timeout_s=120.0)
+
+
+def test_a_loads_seed_sets_the_simulated_sensor_noise_of_its_runs(svc):
+    """Same seed, same sensor noise (sample for sample); another seed, other noise of the
+    accelerometer's size on the same motion; the recording names the seed."""
+    client, _ = svc
+    motion = {"desired_acc_m_s2": _short_motion(), "name": "sine", "mass_kg": MASS_KG}
+    a = _run_to_end(client, seed=11, **motion)
+    b = _run_to_end(client, seed=11, **motion)
+    c = _run_to_end(client, seed=12, **motion)
+    d = _run_to_end(client, **motion)                      # no seed: [driver.sim] seed
+    np.testing.assert_array_equal(a["acc_m_s2"], b["acc_m_s2"])
+    diff = c["acc_m_s2"] - a["acc_m_s2"]
+    assert np.any(diff != 0.0)
+    # Two draws of the accelerometer's white noise differ by sqrt(2) sigma RMS; the loop's
+    # response to its own sensor noise adds a little; the motion itself is the same.
+    from plant_sim.params import load_plant_params
+    two_draws = np.sqrt(2.0) * load_plant_params().sensors.accel_noise_m_s2
+    assert 0.9 * two_draws < np.std(diff) < 2.0 * two_draws
+    assert [r["attrs"]["seed"] for r in (a, b, c, d)] == [11, 11, 12, 5]
+
+
+def test_a_seed_is_refused_on_a_real_rig_in_one_line():
+    from controller.service.config import parse_config
+    from controller.service.prepare import MotionRefused
+    from controller.service.sources import sensor_seed
+
+    can = parse_config({"driver": {"backend": "can"}, "loop": {"clock": "lockstep"}})
+    with pytest.raises(MotionRefused) as exc:
+        sensor_seed(can, {"seed": 3})
+    assert "simulator's" in str(exc.value) and "can" in str(exc.value) and "\n" not in str(exc.value)
+    assert sensor_seed(can, {}) is None
+    assert sensor_seed(parse_config({"driver": {"sim": {"seed": 4}}}), {}) == 4
+
+
+def test_an_infeasible_drive_file_is_refused_naming_the_limit(svc):
+    client, records = svc
+    d = desired()
+    save_drive(DriveFile(5.0 * d, d, RATE_HZ, PROV), records / "big.h5")
+    msg = _refusal(client, drive="big.h5")
+    assert msg.startswith("infeasible: drive 'big.h5': ") and "peak table displacement" in msg
+    assert "table.stroke_m" in msg and "largest scale that fits" in msg
+    # The same drive at a scale that fits loads.
+    assert client.check("load", drive="big.h5", scale=0.2, mass_kg=MASS_KG, controller=KIND)["n_samples"] == d.size
+
+
+def test_load_and_start_right_after_last_run_names_the_run(svc):
+    """last_run is published once the table is back at rest (ARMED): a client that loads and
+    starts as soon as it sees it is not refused."""
+    import time
+
+    client, _ = svc
+    motion = {"desired_acc_m_s2": _short_motion(), "name": "sine", "mass_kg": MASS_KG,
+              "controller": KIND}
+    client.check("load", **motion)
+    client.check("arm")
+    for _ in range(3):
+        run_id = client.check("start")["run_id"]
+        while True:
+            st = client.check("status")
+            if (st.get("last_run") or {}).get("run_id") == run_id:
+                break
+            time.sleep(0.001)
+        assert st["state"] == "ARMED" and st["last_run"]["end_reason"] == "completed"
+        client.check("load", **motion)       # at once: no illegal_transition

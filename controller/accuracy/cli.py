@@ -40,13 +40,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     if which == "identify":
         p.add_argument("--rms", type=float, default=None, help="noise level [m/s^2 RMS] (default: params.toml)")
         p.add_argument("--duration", type=float, default=None, help="noise duration [s] (default: params.toml)")
-        p.add_argument("--seed", type=int, default=1, help="sensor-noise seed of the run (default 1)")
+        p.add_argument("--seed", type=int, default=None,
+                       help="sensor-noise seed of the run (default 1 offline; on a simulated service "
+                            "derived from controller and mass, controller/accuracy/seeds.py)")
+        p.add_argument("--service", default=None, metavar="ENDPOINT",
+                       help="identify on a running `shaketable serve` (e.g. tcp://127.0.0.1:5555): a "
+                            "characterisation run (load characterise), recorded like any run; the "
+                            "response is estimated from its recording; --plant and --inner are the "
+                            "service's own")
+        p.add_argument("--timeout", type=float, default=1800.0,
+                       help="with --service: seconds the run may take (default 1800)")
     else:
         p.add_argument("--record", default="elcentro", help="motion name or file (default elcentro)")
         p.add_argument("--records-dir", default=None, help="ground-motion folder (default ../shared/ground_motions)")
         p.add_argument("--scale", type=float, default=1.0, help="record scale factor (default 1)")
         p.add_argument("--frf", type=Path, default=None,
-                       help="frequency-response file from `shaketable identify` (default: identify first)")
+                       help="frequency-response file from `shaketable identify` (offline or --service; "
+                            "default: identify first, on the service with --service)")
         p.add_argument("--iterations", type=int, default=None, help="number of iterations (default: params.toml)")
         p.add_argument("--alpha", type=float, default=None, help="iteration gain (default: params.toml, 0.7)")
         p.add_argument("--iteration-scale", type=float, default=1.0,
@@ -54,7 +64,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         p.add_argument("--service", default=None, metavar="ENDPOINT",
                        help="run every iteration on a running `shaketable serve` (e.g. tcp://127.0.0.1:5555): "
                             "each drive is written as a drive file under --records-dir (the service's "
-                            "[controller] records_dir), loaded, run and read back from its recording; needs --frf")
+                            "[controller] records_dir), loaded, run and read back from its recording, each "
+                            "with a fresh sensor-noise seed on a simulated service")
         p.add_argument("--drive-dir", type=Path, default=None,
                        help="with --service: folder under --records-dir for the drive files (default <records-dir>/drives)")
         p.add_argument("--timeout", type=float, default=600.0, help="with --service: seconds one run may take (default 600)")
@@ -93,20 +104,50 @@ def _identify(args) -> int:
     if any(not v > 0 for v in changes.values()):
         raise ValueError("--rms and --duration must be > 0")
     ident = dataclasses.replace(params.identification, **changes)
-    case = _case(args)
-    frf, res = identify(build_case_controller(case), make_driver(case, args.seed), ident, args.rate_hz,
-                        {"rig": f"sim:{args.plant}", "specimen_mass_kg": args.mass, "inner": args.inner,
-                         "sensor_seed": args.seed})
+    if args.service is not None:
+        frf, disp_m, recentre = _identify_on_service(args, ident)
+        where = f"service {args.service}, rig {frf.provenance.get('rig')}"
+    else:
+        case = _case(args)
+        seed = 1 if args.seed is None else args.seed
+        frf, res = identify(build_case_controller(case), make_driver(case, seed), ident, args.rate_hz,
+                            {"rig": f"sim:{args.plant}", "specimen_mass_kg": args.mass, "inner": args.inner,
+                             "sensor_seed": seed})
+        disp_m, recentre, where = res.disp_m, res.meta.get("recentre"), f"{args.plant} plant"
     save_frf(frf, args.out / "frf.h5")
     figures.frequency_response({f"{args.controller}, {args.mass:.0f} kg": frf},
-                               f"closed loop, drive -> table acceleration ({args.plant} plant)", args.out / "frf.png")
+                               f"closed loop, drive -> table acceleration ({where})", args.out / "frf.png")
     summary = _frf_summary(frf)
-    summary.update(peak_disp_m=float(np.max(np.abs(res.disp_m))), recentre=res.meta.get("recentre"))
+    summary.update(peak_disp_m=float(np.max(np.abs(disp_m))), recentre=recentre)
     (args.out / "identify.json").write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False))
     print(f"identified {args.controller} with {args.mass:.0f} kg: |H| {summary['gain_1hz']:.2f} at 1 Hz, "
           f"{summary['gain_5hz']:.2f} at 5 Hz, peak {summary['peak_gain']:.2f} at {summary['peak_hz']:.1f} Hz; "
           f"wrote {args.out}/frf.h5, frf.png, identify.json")
     return 0
+
+
+def _identify_on_service(args, ident):
+    """(response, table displacement, None) of a characterisation run on ``args.service``."""
+    from controller.accuracy.frf import check_frf
+    from controller.accuracy.service_identify import identify_on_service, service_identify_seed
+    from controller.accuracy.service_runs import simulated_service
+    from controller.service.client import OperatorClient
+
+    if args.inner != "paper" or args.plant != "committed":
+        raise ValueError("--service identifies the service's own plant and controller parameters; "
+                         "--plant and --inner apply offline only")
+    client = OperatorClient(args.service, timeout_s=30.0, retries=1)
+    try:
+        seed = getattr(args, "seed", None)
+        if seed is None and simulated_service(client):
+            seed = service_identify_seed(args.controller, args.mass)
+        frf, rec = identify_on_service(client, ident, mass_kg=args.mass, controller=args.controller,
+                                       sensor_seed=seed, timeout_s=max(args.timeout, 2 * ident.duration_s),
+                                       provenance={"service": args.service})
+    finally:
+        client.close()
+    check_frf(frf, rate_hz=args.rate_hz, origin=f"service {args.service}")
+    return frf, rec["disp_m"], None
 
 
 def _frf_summary(frf) -> dict:
@@ -121,7 +162,7 @@ def _frf_summary(frf) -> dict:
 
 def _iterate(args) -> int:
     from controller.accuracy.drivefile import DriveFile, save_drive
-    from controller.accuracy.frf import check_frf, load_frf
+    from controller.accuracy.frf import check_frf, load_frf, save_frf
     from controller.accuracy.iterate import iterate
     from controller.accuracy.methods import build_case_controller, identify_specimen, make_driver, play
     from controller.accuracy.params import load_accuracy_params
@@ -137,8 +178,11 @@ def _iterate(args) -> int:
         raise ValueError("--alpha must be in (0, 1] and --iterations >= 0")
     motion = prepare(resolve(args.record, args.records_dir), args.rate_hz, scale=args.scale)
     if args.service is not None and args.frf is None:
-        raise ValueError("--service needs --frf: a frequency response identified on that rig with the specimen mounted")
-    if args.frf is not None:
+        frf, _, _ = _identify_on_service(args, params.identification)
+        save_frf(frf, args.out / "frf.h5")
+        print(f"identified on the service: |H| {frf.gain_at(1.0):.2f} at 1 Hz, {frf.gain_at(5.0):.2f} at 5 Hz; "
+              f"wrote {args.out}/frf.h5", flush=True)
+    elif args.frf is not None:
         frf = load_frf(args.frf)
         # On the service the response names the rig; the service refuses a drive for another.
         rig = frf.provenance.get("rig") if args.service else f"sim:{args.plant}"
@@ -186,7 +230,8 @@ def _iterate(args) -> int:
 
 def _service_runs(args, desired_m_s2, prov):
     """(run_drive, play_full) on the service ``args.service`` (controller.accuracy.service_runs)."""
-    from controller.accuracy.service_runs import service_run_drive
+    from controller.accuracy.seeds import run_seed
+    from controller.accuracy.service_runs import service_run_drive, simulated_service
     from controller.service.client import OperatorClient
 
     if args.inner != "paper":
@@ -200,10 +245,17 @@ def _service_runs(args, desired_m_s2, prov):
     drive_dir.mkdir(parents=True, exist_ok=True)
     client = OperatorClient(args.service, timeout_s=10.0, retries=1)
     desired = np.asarray(desired_m_s2, dtype=float)
+    # Fresh sensor noise for every run, seeded as offline (controller/accuracy/seeds.py).
+    fresh = simulated_service(client)
+
+    def seed_of(run):
+        return run_seed(prov["record"], args.mass, "iter", run) if fresh else None
+
     iter_drive = service_run_drive(client, root, desired * args.iteration_scale, args.rate_hz, prov,
-                                   drive_dir=drive_dir, timeout_s=args.timeout)
+                                   drive_dir=drive_dir, timeout_s=args.timeout, seed_of=seed_of)
     full_drive = service_run_drive(client, root, desired, args.rate_hz, {**prov, "level": "full"},
-                                   drive_dir=drive_dir, label="full", timeout_s=args.timeout)
+                                   drive_dir=drive_dir, label="full", timeout_s=args.timeout,
+                                   seed_of=lambda k: seed_of("full"))
     return iter_drive, lambda drive: full_drive(drive, 0)
 
 

@@ -37,12 +37,19 @@ def identify(controller: Controller, driver: Driver, params: IdentifyParams, rat
     drive = identification_signal(params, rate_hz)
     controller.load(drive)
     res = run_case(controller, driver, record_signals=False)
-    prov = {"controller": controller.kind, "noise_band_hz": [params.f_lo_hz, params.f_hi_hz],
-            "noise_rms_m_s2": params.rms_m_s2, "duration_s": params.duration_s,
-            "noise_seed": params.seed, "peak_disp_m": float(abs(res.disp_m).max()),
-            **(provenance or {})}
+    prov = identification_provenance(params, controller.kind, res.disp_m, provenance)
     frf = estimate_h1(drive, res.acc_m_s2, rate_hz, params.segment_s, prov)
     return frf, res
+
+
+def identification_provenance(params: IdentifyParams, controller_kind: str, disp_m,
+                              provenance: dict | None = None) -> dict:
+    """What a response file says about how it was measured: controller, noise settings, the
+    run's peak table displacement, then ``provenance`` (rig, specimen_mass_kg, ...)."""
+    return {"controller": controller_kind, "noise_band_hz": [params.f_lo_hz, params.f_hi_hz],
+            "noise_rms_m_s2": params.rms_m_s2, "duration_s": params.duration_s,
+            "noise_seed": params.seed, "peak_disp_m": float(abs(disp_m).max()),
+            **(provenance or {})}
 
 
 DriverFactory = Callable[[int], Driver]

@@ -1,5 +1,5 @@
-"""Runs on the service: a drive played by ``shaketable serve`` over ZeroMQ, measured from its
-recording.
+"""Runs on the service: a drive (or any load) played by ``shaketable serve`` over ZeroMQ,
+measured from its recording.
 
 :func:`service_run_drive` makes the ``run_drive(drive, k)`` of
 :func:`controller.accuracy.iterate.iterate` (the same update rule and divergence monitor as
@@ -44,16 +44,20 @@ def wait_run_end(client: Any, run_id: str | None, timeout_s: float) -> dict:
         time.sleep(0.05)
 
 
-def play_on_service(client: Any, drive_path: Path, records_dir: Path, *, mass_kg: float,
-                    controller: str, timeout_s: float) -> dict:
-    """Load ``drive_path`` (under ``records_dir``), run it, and return the recording read by
-    :func:`controller.report.load_run` (RUNNING rows; desired = the drive's reference) with
-    its ``recording_path``."""
+def simulated_service(client: Any) -> bool:
+    """Whether the service drives the simulator (its sensor noise then has a seed to set)."""
+    return (client.check("status").get("driver") or {}).get("backend") == "sim"
+
+
+def run_on_service(client: Any, load_args: dict, timeout_s: float) -> dict:
+    """``load`` with ``load_args`` once the table is at rest, arm (if needed), start, wait for
+    the run's end, and return its recording read by :func:`controller.report.load_run`
+    (RUNNING rows; ``desired_acc_m_s2`` the test's reference, ``drive_acc_m_s2`` what the
+    controller played) with its ``recording_path``; ServiceRunError unless it completed."""
     from controller.report import load_run
 
     wait_run_end(client, None, timeout_s)
-    client.check("load", drive=str(Path(drive_path).relative_to(records_dir)), mass_kg=mass_kg,
-                 controller=controller)
+    client.check("load", **load_args)
     if client.check("status")["state"].upper() != "ARMED":
         client.check("arm")
     run_id = client.check("start")["run_id"]
@@ -66,14 +70,26 @@ def play_on_service(client: Any, drive_path: Path, records_dir: Path, *, mass_kg
     return rec
 
 
+def play_on_service(client: Any, drive_path: Path, records_dir: Path, *, mass_kg: float,
+                    controller: str, timeout_s: float, seed: int | None = None) -> dict:
+    """Load ``drive_path`` (under ``records_dir``) and run it (:func:`run_on_service`);
+    ``seed``: the simulator's sensor-noise seed of the run (None: the service's own)."""
+    args = {"drive": str(Path(drive_path).relative_to(records_dir)), "mass_kg": mass_kg,
+            "controller": controller}
+    if seed is not None:
+        args["seed"] = int(seed)
+    return run_on_service(client, args, timeout_s)
+
+
 def service_run_drive(client: Any, records_dir: Path, desired_m_s2: np.ndarray, rate_hz: float,
                       provenance: dict, *, drive_dir: Path | None = None, label: str = "drive",
-                      timeout_s: float = 600.0
+                      timeout_s: float = 600.0, seed_of: Callable[[int], int] | None = None
                       ) -> Callable[[np.ndarray, int], np.ndarray]:
     """``run_drive(drive, k)`` for :func:`iterate`: run k's drive file is
     ``<drive_dir>/<label>_<UTC time>_<k>.h5`` (provenance + ``iteration``; ``drive_dir`` under the
     service's ``records_dir``, default that itself), judged against ``desired_m_s2`` (the motion
-    at the iteration's amplitude)."""
+    at the iteration's amplitude); ``seed_of(k)`` is run k's sensor-noise seed on a simulated
+    rig (:mod:`controller.accuracy.seeds`; None: the service's own seed)."""
     records_dir = Path(records_dir)
     drive_dir = Path(drive_dir or records_dir)
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
@@ -81,10 +97,11 @@ def service_run_drive(client: Any, records_dir: Path, desired_m_s2: np.ndarray, 
 
     def run_drive(drive: np.ndarray, k: int) -> np.ndarray:
         path = drive_dir / f"{label}_{stamp}_{k:02d}.h5"
-        save_drive(DriveFile(np.asarray(drive, float), desired, rate_hz,
-                             {**provenance, "iteration": k}), path)
+        seed = None if seed_of is None else seed_of(k)
+        prov = {**provenance, "iteration": k, **({} if seed is None else {"sensor_seed": seed})}
+        save_drive(DriveFile(np.asarray(drive, float), desired, rate_hz, prov), path)
         rec = play_on_service(client, path, records_dir, mass_kg=provenance["specimen_mass_kg"],
-                              controller=provenance["controller"], timeout_s=timeout_s)
+                              controller=provenance["controller"], timeout_s=timeout_s, seed=seed)
         acc = np.asarray(rec["acc_m_s2"], dtype=float)
         if acc.size != desired.size:
             raise ServiceRunError(f"run {k} recorded {acc.size} RUNNING samples for a drive of "
@@ -94,4 +111,4 @@ def service_run_drive(client: Any, records_dir: Path, desired_m_s2: np.ndarray, 
     return run_drive
 
 
-__all__ = ["ServiceRunError", "play_on_service", "service_run_drive", "wait_run_end"]
+__all__ = ["ServiceRunError", "play_on_service", "run_on_service", "simulated_service", "service_run_drive", "wait_run_end"]

@@ -57,8 +57,23 @@ def _arg(kind: Any, doc: str, *, flag: str | None = None, metavar: str | None = 
     return Annotated[kind, Meta(description=doc, extra=extra, **bounds)] | UnsetType
 
 
+class CharacteriseArgs(Args):
+    """The band-limited white noise of a characterisation run (``load`` with ``characterise``);
+    a value left out is ``controller/accuracy/params.toml``'s ``[identification]`` value."""
+
+    rms_m_s2: _arg(float, "noise level, RMS of the untapered part [m/s^2]", gt=0.0,
+                   le=10.0) = UNSET
+    duration_s: _arg(float, "noise duration [s]", gt=0.0, le=3600.0) = UNSET
+    f_lo_hz: _arg(float, "lower band edge [Hz]", gt=0.0, le=100.0) = UNSET
+    f_hi_hz: _arg(float, "upper band edge [Hz], below half the loop rate", gt=0.0,
+                  le=2000.0) = UNSET
+    noise_seed: _arg(int, "seed of the noise signal (not of the sensor noise: that is "
+                          "load's seed)", ge=0, le=2**32 - 1) = UNSET
+
+
 class LoadArgs(Args):
-    """Arguments of ``load``: exactly one of ``record``, ``desired_acc_m_s2`` or ``drive``."""
+    """Arguments of ``load``: exactly one of ``record``, ``desired_acc_m_s2``, ``drive`` or
+    ``characterise``."""
 
     record: _arg(str, "manifest name (elcentro, kobe, nacc1, ...) or a record file under the "
                       "configured records directories", min_length=1, max_length=256) = UNSET
@@ -72,6 +87,15 @@ class LoadArgs(Args):
                      "reference and the report judges the run against it; refused if made for "
                      "another rate, rig, specimen mass or controller", metavar="FILE",
                 min_length=1, max_length=256) = UNSET
+    characterise: _arg(CharacteriseArgs, "characterisation run: the service plays band-limited "
+                                          "white noise (controller.accuracy.noise, as offline "
+                                          "shaketable identify) through the controller with the "
+                                          "specimen mounted, recorded like any run and marked "
+                                          "run_kind characterise; every field optional, "
+                                          "default params.toml [identification]",
+                        metavar="KEY=VALUE") = UNSET
+    seed: _arg(int, "sensor-noise seed of the runs of this load (sim backend only; default "
+                    "[driver.sim] seed)", ge=0, le=2**32 - 1) = UNSET
     name: _arg(str, "name of a desired_acc_m_s2 motion (recordings, status)", cli=False,
                min_length=1, max_length=64) = UNSET
     scale: _arg(float, "amplitude scale of the record [1]", gt=0.0, le=10.0) = UNSET
@@ -211,15 +235,18 @@ def _fields(cmd: Command) -> list[tuple[str, bool, Any, str, dict]]:
 
 
 def cli_options(cmd: Command) -> list[dict[str, Any]]:
-    """The ``ctl`` options of a command's scalar arguments: name, flag, type, help, metavar."""
+    """The ``ctl`` options of a command's scalar and map arguments: name, flag, type, help,
+    metavar, nargs (a map argument, e.g. ``characterise``, is given as KEY=VALUE words)."""
     out = []
     for name, _, t, doc, extra in _fields(cmd):
-        kind = {msgspec.inspect.FloatType: float, msgspec.inspect.IntType: int,
-                msgspec.inspect.StrType: str}.get(type(t))
+        is_map = isinstance(t, msgspec.inspect.StructType)
+        kind = str if is_map else {msgspec.inspect.FloatType: float, msgspec.inspect.IntType: int,
+                                   msgspec.inspect.StrType: str}.get(type(t))
         if kind is None or not extra.get("cli", True):
             continue
         out.append({"name": name, "flag": extra.get("flag") or "--" + name.replace("_", "-"),
-                    "type": kind, "metavar": extra.get("metavar"), "help": _describe(t, doc)})
+                    "type": kind, "metavar": extra.get("metavar"), "help": _describe(t, doc),
+                    "nargs": "*" if is_map else None})
     return out
 
 
@@ -233,7 +260,21 @@ def _describe(t: Any, doc: str) -> str:
             rng.append(f"{sym} {v:g}" if isinstance(v, float) else f"{sym} {v}")
     if isinstance(t, msgspec.inspect.ListType):
         rng.append(f"items {_bounds_text(t.item_type)}")
+    if isinstance(t, msgspec.inspect.StructType):
+        rng.extend(f"{f.name} {_describe(_meta(f.type)[0], '').strip() or 'any'}"
+                   for f in t.fields)
     return doc + (f" ({', '.join(rng)})" if rng else "")
+
+
+def _meta(t: Any) -> tuple[Any, str]:
+    """(bare type, meaning) of an optional, annotated field type."""
+    if isinstance(t, msgspec.inspect.UnionType):
+        t = next(x for x in t.types if not isinstance(x, msgspec.inspect.UnsetType))
+    doc = ""
+    if isinstance(t, msgspec.inspect.Metadata):
+        doc = (t.extra_json_schema or {}).get("description", "")
+        t = t.type
+    return t, doc
 
 
 def _bounds_text(t: Any) -> str:
@@ -245,7 +286,7 @@ def _bounds_text(t: Any) -> str:
 def _type_word(t: Any) -> str:
     return {msgspec.inspect.FloatType: "number", msgspec.inspect.IntType: "int",
             msgspec.inspect.StrType: "str", msgspec.inspect.ListType: "array of numbers",
-            msgspec.inspect.DictType: "map"}.get(type(t), "value")
+            msgspec.inspect.DictType: "map", msgspec.inspect.StructType: "map"}.get(type(t), "value")
 
 
 def _args_markdown(cmd: Command) -> str:
@@ -281,7 +322,7 @@ def json_schema() -> dict[str, Any]:
             "$defs": components}
 
 
-__all__ = ["COMMANDS", "Command", "Args", "LoadArgs", "SetParamsArgs", "ArgumentError",
+__all__ = ["COMMANDS", "Command", "Args", "LoadArgs", "CharacteriseArgs", "SetParamsArgs", "ArgumentError",
            "ANY_STATE", "command_transitions", "cli_options", "reference_markdown",
            "json_schema"]
 

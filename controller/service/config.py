@@ -85,7 +85,7 @@ class SimDriverConfig:
     specimen_mass_kg: float = _key(0.0, "kg", "specimen mass on the table (a `load` may "
                                    "change it)", ge=0.0, le=1.0e5)
     seed: int = _key(0, "", "sensor-noise seed; the plant restarts from it at every lockstep "
-                     "start", ge=0)
+                     "start; a load's seed replaces it for that load's runs", ge=0)
     hold_setpoint_v: float = _key(0.0, "V", "spool command while the valve is in HOLD or "
                                   "DISABLED", ge=-10.0, le=10.0)
 

@@ -43,14 +43,14 @@ from controller.service.commands import COMMANDS, ArgumentError
 from controller.service.config import CONTROLLER_KINDS, ConfigError, ServiceConfig, to_dict
 from controller.service.lifecycle import MOVING, IllegalTransition, State, check_command
 from controller.service.clocks import ClockMismatch
-from controller.service.drives import prepare_drive
 from controller.service.loop import ControlLoop, Refused, Run, Swap
 from controller.service.param_ranges import ParamError, apply_changes, params_dict, ranges_dict
 from controller.service.prepare import (Loaded, MotionRefused, build_driver,
                                         default_controller_factory, load_service_rig,
-                                        open_recording, prepare_motion, safety_limits,
+                                        open_recording, safety_limits,
                                         startup_problems)
 from controller.service.recorder import RecordingError, git_revision
+from controller.service.sources import prepare_source, sensor_seed, with_sim_seed
 from controller.service.supervisor import SafetyActions, Supervisor
 
 log = structlog.get_logger("controller.service")
@@ -114,6 +114,7 @@ class ServiceCore:
         self._controller_params = load_controller_params(c.fixed_path or None, c.tuned_path or None)
         self.specimen_mass_kg = config.driver.sim.specimen_mass_kg if config.driver.backend == "sim" else 0.0
         self.loaded: Loaded | None = None
+        self._sim_seed = config.driver.sim.seed if config.driver.backend == "sim" else None
         self._lock = threading.RLock()
         self._dispatcher = Dispatcher(self)
         self._run_ids = itertools.count(1)
@@ -306,29 +307,27 @@ class ServiceCore:
         # specimen is what it is, and mass_kg declares it for the feasibility check, the
         # safety limits and the recording.
         mass = args.get("mass_kg", self.specimen_mass_kg)
-        reference = None
         try:
-            if "drive" in args:
-                if "record" in args or "desired_acc_m_s2" in args:
-                    raise MotionRefused("bad_args", "give one of record, desired_acc_m_s2 or drive")
-                name, desired, reference, provenance = prepare_drive(self.config, args, scale,
-                                                                     mass, kind)
-            else:
-                name, desired, provenance = prepare_motion(self.config, self.rig, args, scale, mass)
+            name, desired, reference, provenance = prepare_source(self.config, self.rig, args,
+                                                                  scale, mass, kind)
+            seed = sensor_seed(self.config, args)
         except MotionRefused as exc:
             raise CommandError(exc.code, str(exc)) from None
         ctrl = self._new_controller(kind, desired)  # proves the pair loads before anything changes
         new_driver = None
-        if mass != self.specimen_mass_kg and self.config.driver.backend == "sim":
-            new_driver = self._driver_factory(self.config, self.plant_params, mass)
+        if self.config.driver.backend == "sim" and (mass != self.specimen_mass_kg
+                                                    or seed != self._sim_seed):
+            new_driver = self._driver_factory(with_sim_seed(self.config, seed), self.plant_params,
+                                              mass)
             self._check_clock(new_driver)
         limits = safety_limits(self.config, self.rig, mass, ctrl.command_limit_v)
         self._post("load", Swap(Supervisor(limits), new_driver))
         if new_driver is not None:
             self.driver = new_driver
         self.specimen_mass_kg = mass
+        self._sim_seed = seed
         self.limits = limits
-        self.loaded = Loaded(name, kind, desired, scale, mass, provenance, reference)
+        self.loaded = Loaded(name, kind, desired, scale, mass, provenance, reference, seed)
         log.info("motion_loaded", **self.loaded.summary())
         return {"state": self.state.value, **self.loaded.summary(),
                 "duration_s": desired.size * self.dt_s}

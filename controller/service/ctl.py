@@ -78,7 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         for opt in cli_options(cmd):
             p.add_argument(opt["flag"], dest=opt["name"], type=opt["type"], default=None,
                            metavar=opt["metavar"], required=opt["name"] in _REQUIRED.get(cmd.name, ()),
-                           help=opt["help"])
+                           help=opt["help"], nargs=opt["nargs"])
     p = sub.add_parser("status", parents=[common], help=_help(COMMANDS["status"]))
     p.add_argument("--full", action="store_true", help="also list every field the service reports")
     p = sub.add_parser("get-params", parents=[common], help=_help(COMMANDS["get_params"]))
@@ -165,7 +165,9 @@ def _request_of(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     if cmd.name == "set_params":
         return "set_params", {"params": parse_assignments(args.assignments)}
     values = {name: getattr(args, name, None) for name in cmd.arg_names}
-    return cmd.name, {k: v for k, v in values.items() if v is not None}
+    # A map argument comes as KEY=VALUE words (``--characterise duration_s=100``).
+    return cmd.name, {k: parse_assignments(v) if isinstance(v, list) else v
+                      for k, v in values.items() if v is not None}
 
 
 def parse_assignments(items: list[str]) -> dict[str, Any]:

@@ -52,6 +52,8 @@ class Loaded:
     #: The test's desired acceleration when ``desired_acc_m_s2`` is a drive (drive file),
     #: else None: the recording keeps it, and the report judges the run against it.
     reference_acc_m_s2: np.ndarray | None = None
+    #: The simulator's sensor-noise seed for the runs of this load (sim backend), else None.
+    seed: int | None = None
 
     def summary(self) -> dict[str, Any]:
         n = int(self.desired_acc_m_s2.size)
@@ -196,13 +198,36 @@ def prepare_motion(config: ServiceConfig, rig: Any, args: Mapping[str, Any],
         prepared = motion.prepare(gm, rate_hz, scale=scale)
     except (ValueError, OSError) as exc:  # RecordError is a ValueError
         raise MotionRefused("bad_args", _without_content(f"record {record!r}: {exc}")) from None
-    if config.controller.check_feasibility:
-        try:
-            motion.check_feasibility(prepared, rig, mass_kg)
-        except ValueError as exc:
-            raise MotionRefused("infeasible", str(exc)) from None
+    check_feasible(config, rig, prepared, mass_kg)
     prov = dict(getattr(prepared, "provenance", {}) or {})
     return prepared.name, np.array(prepared.acc_m_s2, dtype=float), prov
+
+
+def check_feasible(config: ServiceConfig, rig: Any, prepared: Any, mass_kg: float,
+                   what: str = "") -> None:
+    """MotionRefused (infeasible) when ``[controller] check_feasibility`` is on and the table
+    cannot follow ``prepared`` (a PreparedMotion) with this specimen; ``what`` prefixes the
+    message (e.g. ``"drive 'x.h5': "``)."""
+    if not config.controller.check_feasibility:
+        return
+    from controller.motion import check_feasibility
+
+    try:
+        check_feasibility(prepared, rig, mass_kg)
+    except ValueError as exc:
+        raise MotionRefused("infeasible", f"{what}{exc}") from None
+
+
+def check_signal_feasible(config: ServiceConfig, rig: Any, name: str, acc_m_s2: np.ndarray,
+                          scale: float, mass_kg: float, what: str = "") -> None:
+    """:func:`check_feasible` for an acceleration at the loop rate that is not a prepared
+    record (a drive, a characterisation noise): the same stroke, velocity and force check."""
+    if not config.controller.check_feasibility:
+        return
+    from controller.motion.preprocess import PreparedMotion
+
+    check_feasible(config, rig, PreparedMotion(name, acc_m_s2, 1.0 / config.loop.rate_hz, scale),
+                   mass_kg, what)
 
 
 def safety_limits(config: ServiceConfig, rig: Any, mass_kg: float,
@@ -236,7 +261,9 @@ def open_recording(config: ServiceConfig, loaded: Any, signals: tuple, run_id: s
         "rate_hz": config.loop.rate_hz, "dt_s": 1.0 / config.loop.rate_hz,
         "clock": config.loop.clock, "driver_backend": config.driver.backend,
         "specimen_mass_kg": loaded.mass_kg, "scale": loaded.scale,
-        "seed": config.driver.sim.seed, "safety_limits_json": limits,
+        "seed": config.driver.sim.seed if loaded.seed is None else loaded.seed,
+        "run_kind": loaded.provenance.get("run_kind", "record"),
+        "safety_limits_json": limits,
         "state_codes_json": {s.value: c for s, c in STATE_CODES.items()},
         "safety_bits_json": {c.name.lower(): int(c) for c in Cause if c},
         "valve_mode_codes_json": VALVE_MODE_CODES,
@@ -276,5 +303,5 @@ def recording_dir_problem(config: ServiceConfig) -> str | None:
 
 
 __all__ = ["Loaded", "load_service_rig", "build_driver", "default_controller_factory", "prepare_motion", "MotionRefused",
-           "checked_record_file", "records_root", "recording_dir_problem", "READER_ARGS",
+           "checked_record_file", "records_root", "check_feasible", "check_signal_feasible", "recording_dir_problem", "READER_ARGS",
            "safety_limits", "open_recording", "startup_problems"]
