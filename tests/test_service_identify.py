@@ -158,3 +158,28 @@ def test_ctl_load_characterise_runs_a_recorded_characterisation(operator_service
     expected = identification_signal(dataclasses.replace(IDENT, duration_s=20.0, rms_m_s2=0.2), RATE_HZ)
     np.testing.assert_array_equal(rec["drive_acc_m_s2"], expected)     # the offline noise itself
     assert rec["attrs"]["run_kind"] == "characterise" and rec["attrs"]["seed"] == 9
+
+
+def test_iterate_on_the_service_identifies_there_when_no_response_is_given(operator_service, tmp_path,
+                                                                           monkeypatch):
+    """`shaketable iterate --service` without --frf: a characterisation run on the service
+    first (its frf.h5 kept in --out, naming the service's rig and recording), then the
+    iterations with that response; the error falls."""
+    import controller.accuracy.params as accuracy_params
+    from controller.cli import main
+
+    short = accuracy_params.load_accuracy_params().with_changes(identification={"duration_s": 100.0})
+    monkeypatch.setattr(accuracy_params, "load_accuracy_params", lambda path=None: short)
+    records = tmp_path / "records"
+    records.mkdir()
+    client, _ = operator_service(_lockstep(records))
+    out = tmp_path / "out"
+    rc = main(["iterate", "--service", client.endpoint, "--records-dir", str(records),
+               "--record", "nacc1", "--mass", "2500", "--controller", KIND, "--iterations", "1",
+               "--out", str(out)])
+    summary = json.loads((out / "iterate.json").read_text())
+    assert rc == 0 and summary["stopped"] == "completed"
+    assert summary["iteration_nrms_pct"][1] < summary["iteration_nrms_pct"][0]
+    frf = load_frf(out / "frf.h5")
+    assert frf.provenance["rig"] == "sim:committed" and frf.provenance["duration_s"] == 100.0
+    assert read_recording(frf.provenance["recording"])["attrs"]["run_kind"] == "characterise"
