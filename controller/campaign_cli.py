@@ -122,12 +122,49 @@ def _add_campaign(p: argparse.ArgumentParser) -> None:
                    help="comma-separated methods: paper (the controllers alone), comp (single-pass "
                         "compensation identified per specimen), iter (drive iteration); comp and iter run "
                         "mrac+tvc (default: paper)")
+    p.add_argument("--inner", default="paper",
+                   help="comma-separated inner loops: paper (Table 1's TVC gains), retuned (K_af = K_ar "
+                        "raised, controller/accuracy/params.toml [inner_retune]); the retuned runs repeat "
+                        "the main cases (committed plant, no damage, no cold start) and are reported apart "
+                        "(default: paper)")
     p.add_argument("--robustness", action="store_true",
                    help="with comp/iter: add specimen damage at 7.5 t (fixed and adaptive feedforward) and "
                         "the perturbed plants at 10 t (8 Hz specimen, bulk modulus -30 %%, 60 Hz valve with 3 ms)")
     p.add_argument("--update", action="store_true",
                    help="keep the runs of OUT/summary.json that this campaign does not repeat, replace those "
                         "it does (same record, mass, controller, method and set-up), and recompute the tables")
+
+
+def _inner_md(rows: list[dict]) -> str:
+    """Median nrms_time_pct of the main cases by method, controller and mass, per inner loop."""
+    main = [r for r in rows if r.get("plant", "committed") == "committed" and not (r.get("damage") or r.get("adaptive"))]
+    inners = sorted({r.get("inner", "paper") for r in main})
+    keys = sorted({(r.get("method", "paper"), r["controller"], r["mass_kg"]) for r in main})
+    lines = ["## Inner loop: median nrms_time_pct [%]", "",
+             "| method | controller | mass [kg] | " + " | ".join(inners) + " |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in inners) + " |"]
+    for meth, kind, mass in keys:
+        cells = []
+        for inner in inners:
+            vals = [r["nrms_time_pct"] for r in main if (r.get("method", "paper"), r["controller"], r["mass_kg"],
+                                                         r.get("inner", "paper")) == (meth, kind, mass, inner)]
+            cells.append(f"{np.median(vals):.2f}" if vals else "—")
+        lines.append(f"| {meth} | {kind} | {mass:.0f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def with_inner_loops(cases: list, inners: tuple[str, ...]) -> list:
+    """The cases with the paper inner loop (if ``inners`` names it), then, for every other inner
+    loop, the main cases again with it: committed plant, no damage, no adaptation, no cold start
+    (the robustness and Figure 10 cases stay the paper loop's)."""
+    import dataclasses
+
+    out = list(cases) if "paper" in inners else []
+    for inner in inners:
+        if inner != "paper":
+            out += [dataclasses.replace(c, inner=inner) for c in cases
+                    if c.plant == "committed" and not (c.damage or c.adaptive or c.cold_start)]
+    return out
 
 
 def _ensure_out_dir(out: Path) -> None:
@@ -182,9 +219,11 @@ def _campaign(args: argparse.Namespace) -> int:
     cases = build_cases(records, masses, kinds, scales, args.rate_hz, args.records_dir) if "paper" in methods else []
     cases += build_method_cases(records, masses, methods, scales, args.rate_hz, args.records_dir,
                                 robustness=args.robustness)
+    cases = with_inner_loops(cases, _parse_list(args.inner, ("paper",), "--inner", allowed=("paper", "retuned")))
 
     def progress(n, total, row):
         tag = (row.get("method", "paper") + ("+adaptive" if row.get("adaptive") else "") + ("+damage" if row.get("damage") else "")
+               + ("" if row.get("inner", "paper") == "paper" else f"+{row['inner']}")
                + ("" if row.get("plant", "committed") == "committed" else f"@{row['plant']}"))
         print(f"  [{n:3d}/{total}] {row['record']:<10s} {row['mass_kg']:6.0f} kg {row['controller']:<9s} "
               f"{tag:<22s} NRMS {row['nrms_time_pct']:6.2f} %  ({row['wall_s']:.1f} s)", flush=True)
@@ -352,7 +391,8 @@ def write_outputs(rows: list[dict], scales: dict, out: Path, wall_s: float, figu
     traces = {(r["record"], r["mass_kg"], r["controller"], r.get("cold_start", False)): r.pop("traces")
               for r in rows if "traces" in r}
     # The paper's tables and acceptance figures are over the paper runs of the committed plant.
-    paper_rows = [r for r in rows if r.get("method", "paper") == "paper" and r.get("plant", "committed") == "committed"]
+    paper_rows = [r for r in rows if r.get("method", "paper") == "paper" and r.get("plant", "committed") == "committed"
+                  and r.get("inner", "paper") == "paper"]
     acc = acceptance(paper_rows) if paper_rows else {}
     acc_methods = accuracy_acceptance(rows)
     if any(k.startswith(("comp_", "iter_")) for k in acc_methods):
@@ -369,6 +409,8 @@ def write_outputs(rows: list[dict], scales: dict, out: Path, wall_s: float, figu
         md += [_acceptance_md(acc), "", _table2(paper_rows), "", _table3(paper_rows), ""]
     if "accuracy" in acc:
         md += [accuracy_md(acc["accuracy"]), ""]
+    if any(r.get("inner", "paper") != "paper" for r in rows):
+        md += [_inner_md(rows), ""]
     if figures:
         made = _figures(paper_rows + cold_rows, traces, out, 1.0 / rate_hz) if paper_rows else []
         made += _method_figures(rows, out, is_main)
