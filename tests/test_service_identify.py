@@ -99,6 +99,7 @@ def test_characterise_requests_are_checked_and_refused_in_one_line(operator_serv
     # 3 m/s^2 RMS of 0.1-40 Hz noise is about 0.75 m peak: beyond the 0.25 m stroke.
     msg = refusal(characterise={"rms_m_s2": 3.0})
     assert msg.startswith("infeasible: characterise: ") and "table displacement" in msg
+    assert "the largest rms_m_s2 that fits is 0.903 m/s^2" in msg
     reply = client.check("load", controller=KIND, characterise={"duration_s": 20.0})
     assert reply["n_samples"] == 20_000 and reply["record"] == "noise_0.1-40Hz"
 

@@ -95,9 +95,19 @@ def prepare_characterisation(config: ServiceConfig, rig: Any, args: Mapping[str,
     except ValueError as exc:
         raise MotionRefused("bad_args", f"characterise: {exc}") from None
     name = f"noise_{params.f_lo_hz:g}-{params.f_hi_hz:g}Hz"
-    check_feasible(config, rig, BandMotion(name, noise, 1.0 / rate_hz, 1.0,
-                                           f_cut_hz=0.5 * params.f_lo_hz),
-                   mass_kg, "characterise: ")
+    try:
+        check_feasible(config, rig, BandMotion(name, noise, 1.0 / rate_hz, 1.0,
+                                               f_cut_hz=0.5 * params.f_lo_hz),
+                       mass_kg, "characterise: ")
+    except MotionRefused as exc:
+        # The scale of the message is the noise level's: say it in the request's own terms.
+        text, _, fits = str(exc).rpartition("the largest scale that fits is ")
+        if not text:
+            raise
+        factor, *rest = fits.split(maxsplit=1)
+        raise MotionRefused(exc.code, f"{text}the largest rms_m_s2 that fits is "
+                                      f"{float(factor) * params.rms_m_s2:.3g} m/s^2"
+                                      + "".join(f" {r}" for r in rest)) from None
     prov = {"source": "characterise", "run_kind": "characterise", "name": name,
             "rig": service_rig_id(config), "rate_hz": rate_hz, "scale": 1.0,
             "noise_band_hz": [params.f_lo_hz, params.f_hi_hz], "noise_rms_m_s2": params.rms_m_s2,
