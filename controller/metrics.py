@@ -215,7 +215,7 @@ def convergence_s(desired: np.ndarray, measured: np.ndarray, dt_s: float, window
     delay, which has converged from the start, 1 s windows, the final quarter and 1.5 x r_ss
     gave 23 s on El Centro and 33 s on Taft (their codas are poorer in high frequencies); the
     settings here give at most 1.4 s on all ten paper motions, and still find a decaying
-    transient (tests/test_metrics.py).
+    transient (tests/controller/test_metrics.py).
 
     Quiet windows are skipped, not counted as converged or unconverged.  With the motions of
     :func:`controller.motion.prepare` (no lead-in padding) t = 0 is the start of the motion.

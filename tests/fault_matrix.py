@@ -1,12 +1,12 @@
 """The README's fault matrix, generated from what the fault tests measured.
 
-tests/test_rig_fault_matrix.py injects each fault into a lockstep run of the service and
+tests/drivers/test_rig_fault_matrix.py injects each fault into a lockstep run of the service and
 measures the trip, the tier, the valve state reached and the time to reach it.  Each test
 checks that the README's row for its fault is the row :func:`render_row` makes of the
 measurement, so the README cannot drift from the behaviour.  When the behaviour changes on
 purpose, regenerate the table from the tests' records::
 
-    SHAKETABLE_FAULT_RECORDS=/tmp/faults.jsonl .venv/bin/python -m pytest -q tests/test_rig_fault_matrix.py
+    SHAKETABLE_FAULT_RECORDS=/tmp/faults.jsonl .venv/bin/python -m pytest -q tests/drivers/test_rig_fault_matrix.py
     .venv/bin/python tests/fault_matrix.py /tmp/faults.jsonl      # rewrites README.md's table
 
 (the first command fails on the rows that changed, and still writes every record).

@@ -7,6 +7,7 @@ The script is only ever run with --dry-run here: without it, it changes the mach
 
 from __future__ import annotations
 
+from conftest import REPO_ROOT
 import configparser
 import inspect
 import re
@@ -20,7 +21,7 @@ import pytest
 from controller.service import config as C
 from plant_sim import hil
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = REPO_ROOT
 DEPLOY = REPO / "deploy"
 RIG_FILE = DEPLOY / "config" / "rig.toml"   # the rig description the configs name, not a config
 SERVICE_CONFIGS = sorted(p for p in (DEPLOY / "config").glob("*.toml") if p != RIG_FILE)

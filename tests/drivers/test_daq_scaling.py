@@ -3,10 +3,10 @@ library is absent.  The hardware path itself is untested: there is no card or ru
 
 from __future__ import annotations
 
+from conftest import REPO_ROOT
 import dataclasses
 import importlib.util
 import inspect
-from pathlib import Path
 
 import pytest
 
@@ -69,7 +69,7 @@ def test_constructor_checks_and_registry():
 def test_shipped_rig_config_keys_are_constructor_arguments():
     import tomllib
 
-    cfg = tomllib.loads((Path(__file__).parents[1] / "deploy" / "config" / "rig-daq.toml").read_text())
+    cfg = tomllib.loads((REPO_ROOT / "deploy" / "config" / "rig-daq.toml").read_text())
     keys = set(cfg["driver"]["daq"])
     assert keys <= set(inspect.signature(DaqDriver).parameters), keys - set(inspect.signature(DaqDriver).parameters)
     DaqDriver(**cfg["driver"]["daq"])

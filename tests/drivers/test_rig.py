@@ -8,6 +8,7 @@ plant's, set the limits, the feasibility check and the controller design.
 
 from __future__ import annotations
 
+from conftest import REPO_ROOT
 import dataclasses
 import re
 import tomllib
@@ -21,7 +22,7 @@ from drivers.rig import DEFAULT_RIG_PATH, RigError, load_rig, parse_rig
 from plant_sim.model import D_T
 from plant_sim.params import load_plant_params
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = REPO_ROOT
 RIG_DATA = tomllib.loads(DEFAULT_RIG_PATH.read_text())
 
 

@@ -3,6 +3,7 @@ reply cache and key files.  No sockets here (see test_operator_server.py)."""
 
 from __future__ import annotations
 
+from conftest import REPO_ROOT
 import enum
 import math
 import os
@@ -306,8 +307,7 @@ def test_keygen_writes_a_private_secret_and_refuses_to_overwrite(tmp_path):
 
 # -- the specification names everything the schema defines ------------------------------------
 def test_the_protocol_document_covers_the_schema():
-    from pathlib import Path
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "OPERATOR_PROTOCOL.md").read_text()
+    doc = (REPO_ROOT / "docs" / "OPERATOR_PROTOCOL.md").read_text()
     assert f"# Operator protocol, version {P.PROTOCOL_VERSION}" in doc
     assert f"MAX_FRAME_BYTES = {P.MAX_FRAME_BYTES}" in doc
     missing = [name for name in (
@@ -320,10 +320,8 @@ def test_the_protocol_document_covers_the_schema():
 
 
 def test_the_documents_command_table_is_the_command_tables():
-    from pathlib import Path
-
     from controller.service import commands
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "OPERATOR_PROTOCOL.md").read_text()
+    doc = (REPO_ROOT / "docs" / "OPERATOR_PROTOCOL.md").read_text()
     block = doc.split("<!-- commands:begin", 1)[1].split("-->", 1)[1].split("<!-- commands:end -->")[0]
     assert block.strip() == commands.reference_markdown(), \
         "docs/OPERATOR_PROTOCOL.md §4: paste `python -m controller.service.commands`"

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
+from conftest import REPO_ROOT
 import dataclasses
-from pathlib import Path
 
 import pytest
 
 from controller.service import config as C
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = REPO_ROOT
 
 
 def error_for(data: dict) -> C.ConfigError:

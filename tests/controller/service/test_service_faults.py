@@ -1,6 +1,6 @@
 """Fault tests: each injects one fault into a lockstep run of the real controller and plant and
 checks the supervisor's action in the recording (and in the plant's true state).  The kill -9
-test runs `shaketable serve` as a real subprocess: tests/test_service_main.py."""
+test runs `shaketable serve` as a real subprocess: tests/controller/service/test_service_main.py."""
 
 from __future__ import annotations
 
