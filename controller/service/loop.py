@@ -36,8 +36,10 @@ from controller.service import loop_status
 from controller.service.lifecycle import MOVING, Lifecycle, State
 from controller.service.mailbox import Refused, Request, RequestHandling, Run, Swap
 from controller.service.cycle import warm_up
+from controller.service.warm_paths import warm_python_paths
 from controller.service.cycle_body import CycleBody
 from controller.service.recording_rows import SLOT_WIDTH, RowWriter
+from controller.service.stall_probe import probe_from_env
 from controller.service.rings import SpscRing
 from controller.service.supervisor import (Cause, SafetyActions, StopRamp, Supervisor, Tier,
                                            cause_names)
@@ -99,6 +101,7 @@ class ControlLoop(RequestHandling, CycleBody):
                               wait_for_writer_s=60.0 if self.clock.simulated else 0.0)
         self._scratch_row = np.empty(SLOT_WIDTH)
         warm_up(supervisor)
+        warm_python_paths(supervisor)
         self.cycle = 0
         self.hydraulics_off = False
         self.run: Run | None = None
@@ -115,6 +118,8 @@ class ControlLoop(RequestHandling, CycleBody):
         self._shutdown = False
         self._finish_pending = False
         self._next_tel_ns = 0
+        #: Opt-in diagnosis of slow cycles (None unless the environment asks for it).
+        self.stall_probe = probe_from_env()
 
     # -- control from other threads (off the real-time path) -------------------------------
     def start(self) -> None:
@@ -170,6 +175,8 @@ class ControlLoop(RequestHandling, CycleBody):
         finally:
             self._close_driver()
             sys.setswitchinterval(switch_interval_s)
+            if self.stall_probe is not None:
+                self.stall_probe.write()
 
     def _try_open_driver(self) -> bool:
         """Open the driver if it is closed; on failure keep the reason and say so once."""
@@ -190,6 +197,7 @@ class ControlLoop(RequestHandling, CycleBody):
         clock = self.clock
         timing = self.timing
         mono = time.monotonic_ns
+        probe = self.stall_probe
         clock.restart()
         while not self._shutdown:
             if not self.driver.is_open:
@@ -202,10 +210,14 @@ class ControlLoop(RequestHandling, CycleBody):
                 clock.restart()
                 continue
             wake = clock.wait()
+            if probe is not None:
+                probe.begin(self.cycle + 1, clock.period_ns, self.lifecycle.state.value)
             self._poll()
             r0 = mono()
             sample, err = self._read()
             read_ns = mono() - r0
+            if probe is not None:
+                probe.read_done()
             wake = clock.sampled(wake)
             run = self.run
             if (err is None and sample is not None and run is not None and run.compiled
@@ -214,6 +226,8 @@ class ControlLoop(RequestHandling, CycleBody):
             else:
                 self._body(sample, err, wake)
             end = mono()
+            if probe is not None:
+                probe.end(self.cycle, wake, r0, end, self.lifecycle.state.value)
             self._account(wake - clock.prev_wake_ns, clock.latency_ns(wake), end - wake,
                           0 if clock.paced_by_read else read_ns)
             missed = clock.finish(wake, end)
