@@ -7,15 +7,21 @@ mark.  When on, every cycle reads the loop thread's own counters at its start an
 end -- ``getrusage(RUSAGE_THREAD)`` and ``/proc/thread-self/schedstat`` -- and a cycle longer
 than the threshold is kept with the differences:
 
-* ``cpu_us``: the thread's CPU time in the cycle (``schedstat`` field 1);
-* ``runq_us``: time it was runnable but not running (field 2: preempted, or throttled);
+* ``cpu_us``: the thread's CPU time in the cycle (``CLOCK_THREAD_CPUTIME_ID``; on a virtual
+  machine without steal accounting it includes time the host took the vCPU away);
+* ``runq_us``: time it was runnable but not running (``schedstat`` field 2: preempted by a
+  higher priority, throttled, or queued on a vCPU the host had stopped);
 * the rest of the cycle (``compute_us - cpu_us - runq_us``) it slept: blocked on a lock,
   the GIL, a pipe, or a major page fault's disk read;
 * ``nvcsw`` / ``nivcsw``: voluntary (blocked) and involuntary (preempted) switches;
 * ``minflt`` / ``majflt``: page faults (a major one reads from disk);
-* ``phases_us``: end of ``_poll`` (requests applied), of the read, of the body, from the wake.
+* ``poll_us`` / ``read_us`` / ``body_us``: the requests applied, the driver's read, the
+  body (step, checks, write, row).
 
-The kept cycles are written as JSON lines to ``<file>.<pid>`` when the loop ends (the loop
+A ``"what": "period"`` line is a whole period (the wait included) longer than a period plus
+the threshold, with the same counters; a ``numba_lock`` line is a hold of numba's compiler
+lock in this process (a compile or a cache load), with the project's frames that called it.
+The kept lines are written as JSON lines to ``<file>.<pid>`` when the loop ends (the loop
 never touches a file while it cycles).  Costs a few microseconds per cycle when on.
 """
 
@@ -54,9 +60,11 @@ class StallProbe:
 
     def _counters(self) -> tuple:
         ru = resource.getrusage(resource.RUSAGE_THREAD)
-        run_ns, wait_ns, _ = os.pread(self._fd, 96, 0).split()
-        return (time.monotonic_ns(), int(run_ns), int(wait_ns), ru.ru_nvcsw, ru.ru_nivcsw,
-                ru.ru_minflt, ru.ru_majflt)
+        _, wait_ns, _ = os.pread(self._fd, 96, 0).split()
+        # CPU time from the thread's clock: schedstat's own figure is only brought up to date
+        # when the thread is switched or ticked, so it reads short within a running stretch.
+        return (time.monotonic_ns(), time.thread_time_ns(), int(wait_ns), ru.ru_nvcsw,
+                ru.ru_nivcsw, ru.ru_minflt, ru.ru_majflt)
 
     def _keep(self, what: str, cycle: int, state: str, a: tuple, b: tuple, **extra: Any) -> None:
         self.slow += 1
