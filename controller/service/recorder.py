@@ -20,16 +20,15 @@ Layout of a recording (every dataset has ``unit`` and ``description`` attributes
 
 Crash safety: the file is opened with ``libver='latest'`` and switched to SWMR mode once
 its datasets exist, datasets are chunked and resizable, and the writer thread flushes within
-0.1 s (at most ``flush_interval_s / 4``) of receiving data.  The loop hands its block over at
-least every ``flush_interval_s / 2``, so ``kill -9`` loses less than ``flush_interval_s`` of
-data and leaves a file that :func:`read_recording` opens (with ``swmr=True``).  A file
-without the ``complete`` attribute did not end cleanly.
+0.1 s (at most ``flush_interval_s / 4``) of receiving data.  The loop's rows reach it through
+the shared ring and the dispatcher within tens of milliseconds
+(:mod:`controller.service.recording_rows`), so ``kill -9`` loses less than
+``flush_interval_s`` of data and leaves a file that :func:`read_recording` opens (with
+``swmr=True``).  A file without the ``complete`` attribute did not end cleanly.
 
-Threading: :class:`Recording` is created off the real-time path (it creates the file);
-:meth:`Recording.take_block` / :meth:`Recording.submit` / :meth:`Recording.event` may run in
-the real-time path (they only move references through queues; a block is allocated there
-only when the writer has fallen behind by more than the pool); all file I/O happens on the
-recording's own writer thread.
+Threading: :class:`Recording` is created and fed off the real-time path, in the service
+process (:meth:`Recording.append` and :meth:`Recording.event` from the dispatcher); all file
+I/O happens on the recording's own writer thread.
 """
 
 from __future__ import annotations
@@ -118,29 +117,24 @@ class Recording:
         attrs: root attributes (strings, numbers; dicts are stored as JSON).
         desired_acc_m_s2: the whole prepared motion, stored once.
         reference_acc_m_s2: a drive file's desired reference (None: the motion is its own).
-        rate_hz: loop rate; with ``flush_interval_s`` it sets the block length.
-        flush_interval_s: bound on the data a crash may lose; the loop submits its block at
-            least every half of it (:attr:`handover_s`).
+        rate_hz: loop rate; with ``flush_interval_s`` it sets the chunk length.
+        flush_interval_s: bound on the data a crash may lose (the writer flushes within a
+            quarter of it, at most 0.1 s, after rows arrive).
     """
 
     def __init__(self, path: str | Path, signal_names: tuple[str, ...], attrs: Mapping[str, Any],
                  desired_acc_m_s2: np.ndarray, rate_hz: float, flush_interval_s: float = 1.0,
-                 pool_blocks: int = 8, reference_acc_m_s2: np.ndarray | None = None):
+                 reference_acc_m_s2: np.ndarray | None = None):
         import h5py  # imported here so importing the service does not pull in HDF5
 
         self.path = Path(path)
         self.signal_names = tuple(signal_names)
         self.n_cols = N_BASE + len(self.signal_names)
-        self.handover_s = flush_interval_s / 2.0
-        self.block_rows = max(16, int(rate_hz * self.handover_s))
+        self.flush_gap_s = min(0.1, flush_interval_s / 4.0)
+        self.block_rows = max(16, int(rate_hz * flush_interval_s / 2.0))  # the chunk length
         self.rows_written = 0
-        #: Blocks allocated because the pool was empty (the writer fell behind).
-        self.overflow_blocks = 0
         self.error: str | None = None
         self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._free: queue.SimpleQueue = queue.SimpleQueue()
-        for _ in range(pool_blocks):
-            self._free.put(np.empty((self.block_rows, self.n_cols)))
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             f = h5py.File(self.path, "w", libver="latest")
@@ -192,38 +186,13 @@ class Recording:
                                         daemon=True)
         self._thread.start()
 
-    # -- real-time path ----------------------------------------------------------------------
-    def take_block(self) -> np.ndarray:
-        """An empty (block_rows, n_cols) block.  Real-time path: from the pool; allocates
-        only if the writer has fallen more than the pool behind (data is never dropped)."""
-        try:
-            return self._free.get_nowait()
-        except queue.Empty:
-            return np.empty((self.block_rows, self.n_cols))
-
-    def take_block_checked(self, wait_s: float = 0.0) -> tuple[np.ndarray, bool]:
-        """:meth:`take_block` and whether it came from the pool (False: the writer is a whole
-        pool behind; the block is new, nothing is lost, and the loop should stop the run).
-        ``wait_s`` > 0 first waits that long for the writer (simulated time can wait)."""
-        try:
-            return (self._free.get(timeout=wait_s) if wait_s > 0 else self._free.get_nowait()), True
-        except queue.Empty:
-            self.overflow_blocks += 1
-            return np.empty((self.block_rows, self.n_cols)), False
-
-    def submit(self, block: np.ndarray, n_rows: int) -> None:
-        """Hand the first ``n_rows`` of ``block`` to the writer.  Real-time path."""
-        if n_rows > 0:
-            self._q.put(("rows", block, n_rows))
-        else:
-            self._free.put(block)
-
+    # -- the dispatcher's side --------------------------------------------------------------
     def append(self, rows: np.ndarray) -> None:
         """Queue rows (n, >= n_cols; the columns past n_cols are ignored) for the writer;
         the array is the writer's from now on.  Off the real-time path (the dispatcher
         draining the loop's ring)."""
         if rows.shape[0]:
-            self._q.put(("owned", rows, rows.shape[0]))
+            self._q.put(("rows", rows, rows.shape[0]))
 
     def event(self, event: Mapping[str, Any]) -> None:
         """Queue one event (a dict, JSON-encoded by the writer).  Real-time path."""
@@ -244,9 +213,10 @@ class Recording:
         f = self._f
         last_flush = time.monotonic()
         dirty = False
-        # Data reaches the file at most flush_gap_s after it reaches this thread, and the loop
-        # hands it over at least every handover_s: together well inside flush_interval_s.
-        flush_gap_s = min(0.1, self.handover_s / 2)
+        # Data reaches the file at most flush_gap_s after it reaches this thread, and the
+        # dispatcher drains the loop's ring every few milliseconds: well inside
+        # flush_interval_s together.
+        flush_gap_s = self.flush_gap_s
         try:
             while True:
                 try:
@@ -254,10 +224,6 @@ class Recording:
                 except queue.Empty:
                     kind = None
                 if kind == "rows":
-                    self._write_rows(payload, n)
-                    self._free.put(payload)
-                    dirty = True
-                elif kind == "owned":
                     self._write_rows(payload, n)
                     dirty = True
                 elif kind == "event":

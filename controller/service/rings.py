@@ -11,7 +11,7 @@ waits for the other.
 
 Overflow is explicit: a producer that finds the ring full does not overwrite unread records,
 it counts the record in ``dropped`` and tells its caller (who decides: telemetry drops a
-frame, the recorder's handover raises a program stop).
+frame, a full recording ring raises a program stop).
 """
 
 from __future__ import annotations

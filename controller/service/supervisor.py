@@ -17,7 +17,7 @@ Two tiers (:class:`Tier`):
   controlling at zero reference, then puts the valve in HOLD.  For conditions where
   controlled motion is still the safest way down: acceleration or force over the limit,
   valve saturated too long, tracking error too large, operator heartbeat lost, recording
-  writer a whole block pool behind (no sample is lost; the run stops before memory grows).
+  reader a whole ring behind (no sample is lost; the run stops before memory grows).
 * INTERLOCK: the valve goes to HOLD (or DISABLED, ``safety.interlock_action``) within one
   period and the hydraulics-off output is raised.  For conditions where the controller can
   no longer be trusted or the table is about to leave its stroke: stroke prediction,
@@ -73,7 +73,7 @@ class Cause(enum.IntFlag):
     OPERATOR_ABORT = 1 << 13   # the operator pressed abort
     HEARTBEAT = 1 << 14        # the operator console went silent (if configured)
     LOOP_ERROR = 1 << 15       # an unexpected exception inside the loop
-    RECORDER = 1 << 16         # the recording writer fell a whole block pool behind
+    RECORDER = 1 << 16         # the recording ring's reader fell a whole ring behind
 
 
 TIER_OF: dict[Cause, Tier] = {
