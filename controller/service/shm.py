@@ -8,6 +8,7 @@ consistent set of values matters, use :class:`SeqBlock`'s sequence counter.
 from __future__ import annotations
 
 import mmap
+import time
 
 import numpy as np
 
@@ -45,7 +46,8 @@ class SeqBlock:
         self._seq[0] += 1
 
     # -- readers ------------------------------------------------------------------------------
-    def read(self, retries: int = 1000) -> dict[str, float]:
+    def read_consistent(self, retries: int = 1000) -> dict[str, float] | None:
+        """One write's fields, or None if the writer was mid-write at every attempt."""
         seq, vals = self._seq, self.values
         for _ in range(retries):
             s0 = int(seq[0])
@@ -54,7 +56,20 @@ class SeqBlock:
             copy = vals.copy()
             if int(seq[0]) == s0:
                 return dict(zip(self.fields, copy.tolist()))
-        return dict(zip(self.fields, vals.tolist()))  # a writer that died mid-write
+        return None
+
+    def read(self, timeout_s: float = 0.05) -> dict[str, float]:
+        """One write's fields.  The loop writes a few times a second for microseconds, so
+        this takes one attempt; a writer that died mid-write leaves the block odd forever,
+        and after ``timeout_s`` its last values are returned as they are."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            fig = self.read_consistent()
+            if fig is not None:
+                return fig
+            if time.monotonic() > deadline:
+                return dict(zip(self.fields, self.values.tolist()))
+            time.sleep(0)
 
 
 __all__ = ["shared_array", "SeqBlock"]

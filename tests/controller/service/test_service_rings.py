@@ -71,3 +71,100 @@ def test_telemetry_frames_are_typed_and_carry_their_runs_signal_names():
     assert f.signals == {"r_d_m": 0.25, "ku": 1.5}
     msg = f.to_message()
     assert msg["disp_ref_m"] == 0.25 and msg["gains"] == {"ku": 1.5} and msg["state"] == "RUNNING"
+
+
+# -- the recording ring's writer (controller/service/recording_rows.py) ----------------------
+class _Sup:
+    """The two supervisor fields a row reads (flags/velocity/stop from its kernel state)."""
+
+    def __init__(self):
+        from controller.service.supervisor import N_STATE
+        self.kernel_state = np.zeros(N_STATE)
+        self.latched = 0
+
+
+class _Ctrl:
+    SIGNALS = ("a", "b")
+
+    def signals_into(self, out):
+        out[:2] = (1.0, 2.0)
+
+
+def _rows(writer, n, first=0):
+    from drivers.base import Sample
+    for i in range(first, first + n):
+        writer.write(Sample(i * 1e-3, 0.0, 0.0, 0.0, 7, i), 0, i, 0.0, 1.0, 0.0, 2, _Sup(),
+                     "active", False, _Ctrl())
+        writer.timing(1000, 0, 10)
+
+
+def test_a_full_recording_ring_keeps_every_row_in_order_and_says_so_once():
+    from controller.service.recorder import COL
+    from controller.service.recording_rows import SLOT_WIDTH, RowWriter, split_rows
+
+    ring = SpscRing(8, SLOT_WIDTH)
+    w = RowWriter(ring)
+    w.begin(serial=3)
+    _rows(w, 20)                       # 12 more than the ring holds, nobody reading
+    assert w.backlog and w.overflowed == 12 and ring.dropped == 0
+    got = [ring.drain()]
+    _rows(w, 5, first=20)              # room again: the overflow goes first, then new rows
+    got.append(ring.drain())
+    while w._overflow:                 # the loop moves the rest in as room appears
+        w._drain_overflow()
+        got.append(ring.drain())
+    assert w.finish(wait_s=1.0)        # the last row, published at the run's end
+    got.append(ring.drain())
+    parts = split_rows(np.concatenate(got))
+    assert [s for s, _ in parts] == [3]
+    cycles = parts[0][1][:, COL["cycle"]]
+    assert cycles.tolist() == list(range(25))          # every row, once, in order
+
+
+def test_rows_of_two_runs_are_told_apart_by_serial():
+    from controller.service.recording_rows import SLOT_WIDTH, RowWriter, split_rows
+
+    ring = SpscRing(64, SLOT_WIDTH)
+    w = RowWriter(ring)
+    w.begin(serial=1)
+    _rows(w, 3)
+    assert w.finish()
+    w.begin(serial=2)
+    _rows(w, 2)
+    assert w.finish()
+    parts = split_rows(ring.drain())
+    assert [(s, r.shape[0]) for s, r in parts] == [(1, 3), (2, 2)]
+
+
+def test_the_status_block_is_never_read_half_written():
+    # A forked writer rewrites every field with the same number, as fast as it can; the
+    # reader must only ever see blocks whose fields agree (the seqlock's promise).
+    from controller.service.shm import SeqBlock
+
+    block = SeqBlock(tuple(f"f{i}" for i in range(20)))
+    pid = os.fork()
+    if pid == 0:
+        try:
+            for k in range(1, 200_000):
+                v = block.begin()
+                v[:] = float(k)
+                block.end()
+        finally:
+            os._exit(0)
+    seen = set()
+    try:
+        while True:
+            done, _ = os.waitpid(pid, os.WNOHANG)
+            fig = block.read_consistent()
+            if fig is not None:        # None: the writer kept it busy for every attempt
+                vals = set(fig.values())
+                assert len(vals) == 1, f"torn read: {sorted(vals)[:3]}"
+                seen |= vals
+            if done:
+                break
+    finally:
+        try:
+            os.kill(pid, 9)
+        except ProcessLookupError:
+            pass
+    assert len(seen) > 1           # the reader saw the writer's progress
