@@ -14,9 +14,10 @@ logging.  Between the two:
   mapped before the fork (:mod:`~controller.service.shm`): the parent reads them without a
   message and without a lock.
 
-The child ignores SIGINT and SIGTERM: the parent stops it in order (``shutdown``: valve
-safe, run ended, driver closed).  If the parent dies, the request pipe reaches end of file
-and the child does the same by itself.  If the child dies, the parent fails the waiting
+The parent stops the child in order (``shutdown``: valve safe, run ended, driver closed);
+SIGTERM makes the child do the same by itself, and it ignores SIGINT (the service handles
+Ctrl-C).  If the parent dies, the request pipe reaches end of file and the child stops in
+order as well.  If the child dies, the parent fails the waiting
 requests with ``loop_dead``, closes the open recording with every row the ring held, and
 reports ``loop_crashed``.
 
@@ -122,8 +123,12 @@ def _receive(loop: Any, conn: Any, sender: _Sender) -> None:
 def _child_main(loop: Any, cmd_r: Any, evt_w: Any, parent_ends: tuple) -> None:
     for conn in parent_ends:
         conn.close()
+    # Ctrl-C reaches the whole process group: the service handles it and stops the loop in
+    # order.  SIGTERM (the service exiting without a close, systemd's stop) asks the loop for
+    # that same orderly stop itself: the handler runs between two bytecodes of the loop
+    # thread and only queues the request.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, lambda *_: loop.mailbox.put(Request("shutdown")))
     sender = _Sender(evt_w)
     loop._emit_raw = sender.send
     threading.Thread(target=_receive, args=(loop, cmd_r, sender), name="loop-requests",

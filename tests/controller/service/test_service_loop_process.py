@@ -131,3 +131,34 @@ def test_the_loops_figures_are_read_from_the_other_process(tmp_path):
     # the loop ran its cycles in the other process; this side sees every one of them
     assert st["timing"]["cycles"] >= last["n_samples"] >= 2000
     assert st["sample"] is not None and np.isfinite(st["sample"]["disp_m"])
+
+
+def test_a_service_that_exits_without_closing_takes_its_loop_process_with_it(tmp_path):
+    # No close(): at interpreter exit the loop process is asked to stop (SIGTERM) and stops
+    # in order; the service's exit neither hangs nor leaves the loop running.
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent(f"""
+        import structlog, sys
+        from controller.service.config import parse_config
+        from controller.service.core import ServiceCore
+        structlog.configure(logger_factory=structlog.PrintLoggerFactory(open("/dev/null", "w")))
+        core = ServiceCore(parse_config({{"loop": {{"clock": "timer"}},
+                                          "recording": {{"dir": {str(tmp_path)!r}}}}})).start()
+        core.handle("arm")
+        print(core.status()["loop_pid"], flush=True)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    loop_pid = int(proc.stdout.split()[-1])
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            os.kill(loop_pid, 0)
+        except ProcessLookupError:
+            break
+        assert time.monotonic() < deadline, "the loop process outlived its service"
+        time.sleep(0.05)
