@@ -46,6 +46,16 @@ class InProcessDriver(Driver):
         self._pending_v = 0.0
         self._seq = 0
 
+    def warm_up(self) -> None:
+        """Load the plant's compiled step into this process now (on a copy: nothing of this
+        driver changes), so that the first read of a loop does not load it in a cycle."""
+        import copy
+
+        twin = copy.deepcopy(self)
+        twin.open()
+        twin.read(None)
+        twin.close()
+
     def _open(self) -> None:
         self.plant.reset()
         self.sync.reset()

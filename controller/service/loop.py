@@ -102,6 +102,9 @@ class ControlLoop(RequestHandling, CycleBody):
         self._scratch_row = np.empty(SLOT_WIDTH)
         warm_up(supervisor)
         warm_python_paths(supervisor)
+        warm_driver = getattr(driver, "warm_up", None)  # the in-process plant's compiled step
+        if warm_driver is not None:
+            warm_driver()
         self.cycle = 0
         self.hydraulics_off = False
         self.run: Run | None = None
