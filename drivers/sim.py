@@ -47,14 +47,15 @@ class InProcessDriver(Driver):
         self._seq = 0
 
     def warm_up(self) -> None:
-        """Load the plant's compiled step into this process now (on a copy: nothing of this
-        driver changes), so that the first read of a loop does not load it in a cycle."""
+        """Load the plant's compiled step into this process now (on a copy of the plant:
+        nothing of this driver changes), so that the first read of a loop does not load it
+        in a cycle."""
         import copy
 
-        twin = copy.deepcopy(self)
-        twin.open()
-        twin.read(None)
-        twin.close()
+        twin = copy.deepcopy(self.plant)
+        twin.reset()
+        twin.sample()                 # the first SYNC samples the plant at rest ...
+        twin.advance_and_sample(0.0)  # ... every later one advances it, then samples
 
     def _open(self) -> None:
         self.plant.reset()

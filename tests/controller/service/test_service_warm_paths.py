@@ -47,9 +47,6 @@ def test_the_loop_process_never_enters_numba_while_it_cycles(tmp_path):
     summary = rows[-1]
     assert summary["summary"] and summary["cycles"] > 1500  # the motion, then the recentre
     held = [r for r in rows if r.get("what", "").startswith("numba")]
-    # The in-process plant (plant_sim/model.py) stands where the rig's hardware would; its
-    # driver's warm_up loads its kernels before the fork, but numba may still take its lock
-    # briefly at the first call in the new process (tens of microseconds, no load: judging
-    # that would be judging speed).  The loop's own code must take it not once.
-    ours = [r for r in held if not r["called_from"][0].startswith("model.py:")]
-    assert ours == [], ours
+    # Neither the loop's own code nor the in-process plant (its driver's warm_up runs before
+    # the fork) takes numba's compiler lock while the loop cycles.
+    assert held == [], held
