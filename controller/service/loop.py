@@ -35,8 +35,7 @@ from controller.service.clocks.realtime import apply_realtime
 from controller.service import loop_status
 from controller.service.lifecycle import MOVING, Lifecycle, State
 from controller.service.mailbox import Refused, Request, RequestHandling, Run, Swap
-from controller.service.cycle import warm_up
-from controller.service.warm_paths import warm_python_paths
+from controller.service.warm_paths import warm_loop
 from controller.service.cycle_body import CycleBody
 from controller.service.recording_rows import SLOT_WIDTH, RowWriter
 from controller.service.stall_probe import probe_from_env
@@ -100,11 +99,7 @@ class ControlLoop(RequestHandling, CycleBody):
         self.rows = RowWriter(self.record_ring,
                               wait_for_writer_s=60.0 if self.clock.simulated else 0.0)
         self._scratch_row = np.empty(SLOT_WIDTH)
-        warm_up(supervisor)
-        warm_python_paths(supervisor)
-        warm_driver = getattr(driver, "warm_up", None)  # the in-process plant's compiled step
-        if warm_driver is not None:
-            warm_driver()
+        warm_loop(supervisor, driver)  # nothing compiles or loads inside a cycle
         self.cycle = 0
         self.hydraulics_off = False
         self.run: Run | None = None

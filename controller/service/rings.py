@@ -16,12 +16,11 @@ frame, a full recording ring raises a program stop).
 
 from __future__ import annotations
 
-import mmap
-
 import numpy as np
 
+from controller.service.shm import shared_array
+
 _HEAD, _TAIL, _DROPPED = 0, 1, 2
-_HEADER_BYTES = 64  # one cache line: the counters do not share a line with the slots
 
 
 class SpscRing:
@@ -32,10 +31,10 @@ class SpscRing:
             raise ValueError(f"ring needs capacity >= 1 and width >= 1, got {capacity}, {width}")
         self.capacity = int(capacity)
         self.width = int(width)
-        self._map = mmap.mmap(-1, _HEADER_BYTES + 8 * self.capacity * self.width)
-        self._ctr = np.ndarray(3, np.int64, buffer=self._map)
-        self.slots = np.ndarray((self.capacity, self.width), np.float64, buffer=self._map,
-                                offset=_HEADER_BYTES)
+        # Counters and slots in separate mappings: the counters never share a cache line
+        # with the slots (each mapping starts on its own page).
+        self._ctr = shared_array(3, np.int64)
+        self.slots = shared_array((self.capacity, self.width))
 
     # -- producer (real-time path: allocates nothing) -------------------------------------------
     def claim(self) -> int:

@@ -403,19 +403,19 @@ class Supervisor:
             flags = _check(self.kernel_state, self._lim, self._disp_ring, True, t_s, sample.seq,
                            sample.valid, sample.disp_m, sample.acc_m_s2, sample.dp_pa,
                            valve_cmd_v, a_ref_m_s2, moving)
-        self.flags = flags
-        if not flags & ~self.latched:
-            return Tier.NONE
-        return self._raise(flags, t_s, valve_cmd_v, a_ref_m_s2, sample)
+        return self._verdict(flags, t_s, valve_cmd_v, a_ref_m_s2, sample)
 
     def judged(self, flags: int, sample: Any, valve_cmd_v: float, a_ref_m_s2: float) -> Tier:
         """:meth:`step` for a cycle whose checks the compiled cycle already ran
         (:mod:`controller.service.cycle`): ``flags`` are what they returned."""
         self._cycle += 1
+        return self._verdict(flags, sample.t_s, valve_cmd_v, a_ref_m_s2, sample)
+
+    def _verdict(self, flags: int, t_s: float, u: float, a_ref: float, sample: Any) -> Tier:
         self.flags = flags
         if not flags & ~self.latched:
             return Tier.NONE
-        return self._raise(flags, sample.t_s, valve_cmd_v, a_ref_m_s2, sample)
+        return self._raise(flags, t_s, u, a_ref, sample)
 
     def _raise(self, flags: int, t_s: float, u: float, a_ref: float, sample: Any) -> Tier:
         new = flags & ~self.latched

@@ -16,7 +16,8 @@ from numba import njit
 
 from controller.service.shm import shared_array
 
-_I, _N, _MAX, _COUNT = 0, 1, 2, 3
+_I, _N, _MAX, _COUNT = 0, 1, 2, 3                 # RingStats counters
+_OVERRUNS, _CONSECUTIVE, _WORST, _CYCLES = 0, 1, 2, 3  # LoopTiming counters
 
 
 @njit(cache=True)
@@ -34,7 +35,7 @@ def _ring_add(buf, ctr, v_ns):
 
 @njit(cache=True)
 def _account(pb, pc, lb, lc, cb, cc, rb, rc, ctr, period_ns, latency_ns, compute_ns, read_ns):
-    ctr[3] += 1  # _CYCLES
+    ctr[_CYCLES] += 1
     _ring_add(pb, pc, period_ns)
     _ring_add(lb, lc, latency_ns)
     _ring_add(cb, cc, compute_ns)
@@ -82,9 +83,6 @@ class RingStats:
         p50, p99 = np.percentile(v, [50.0, 99.0])
         return {"p50_us": float(p50) / 1e3, "p99_us": float(p99) / 1e3,
                 "max_us": self.max_ns / 1e3, "n": int(self.count)}
-
-
-_OVERRUNS, _CONSECUTIVE, _WORST, _CYCLES = 0, 1, 2, 3
 
 
 class LoopTiming:

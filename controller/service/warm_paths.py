@@ -28,6 +28,7 @@ import numpy as np
 
 from controller import kernel as K
 from controller.service import loop_status
+from controller.service.cycle import warm_up
 from controller.service.lifecycle import State
 from controller.service.recorder import VALVE_MODE_CODES
 from controller.service.recording_rows import SLOT_WIDTH, RowWriter
@@ -35,6 +36,17 @@ from controller.service.rings import SpscRing
 from controller.service.telemetry import TelemetryChannel, write_frame
 from controller.service.timing import LoopTiming
 from drivers.base import Sample
+
+
+def warm_loop(supervisor: Any, driver: Any) -> None:
+    """Everything a loop built with ``supervisor`` and ``driver`` would load in a cycle: the
+    compiled run cycle, the Python body's kernels, and the driver's own (its ``warm_up``,
+    e.g. the in-process plant's step)."""
+    warm_up(supervisor)
+    warm_python_paths(supervisor)
+    warm_driver = getattr(driver, "warm_up", None)
+    if warm_driver is not None:
+        warm_driver()
 
 
 def warm_python_paths(supervisor: Any) -> None:
@@ -75,4 +87,4 @@ def warm_python_paths(supervisor: Any) -> None:
     _fxnlms_step(np.zeros(2), np.zeros(64), np.zeros(64), 0, 0, 0.0, 0.0, 0)
 
 
-__all__ = ["warm_python_paths"]
+__all__ = ["warm_loop", "warm_python_paths"]
