@@ -237,7 +237,7 @@ def _campaign(args: argparse.Namespace) -> int:
         rows, scales, wall_before = merge_runs(args.out / "summary.json", rows, scales)
         wall += wall_before
     write_outputs(rows, scales, args.out, wall, figures=not args.no_figures, rate_hz=args.rate_hz,
-                  keep_figures=args.update)
+                  keep_figures=args.update, records_dir=args.records_dir)
     print(f"campaign done in {time.perf_counter() - t0:.1f} s; wrote {args.out}/summary.json, {args.out}/tables.md")
     if n_ok < len(cases):
         print(f"campaign: {len(cases) - n_ok} of {len(cases)} runs failed (causes above)", flush=True)
@@ -385,7 +385,7 @@ def _acceptance_md(acc: dict) -> str:
 
 
 def write_outputs(rows: list[dict], scales: dict, out: Path, wall_s: float, figures: bool = True,
-                  rate_hz: float = 1000.0, keep_figures: bool = False) -> dict:
+                  rate_hz: float = 1000.0, keep_figures: bool = False, records_dir: str | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     from controller.accuracy.acceptance import accuracy_acceptance, accuracy_md, is_main
     traces = {(r["record"], r["mass_kg"], r["controller"], r.get("cold_start", False)): r.pop("traces")
@@ -413,7 +413,7 @@ def write_outputs(rows: list[dict], scales: dict, out: Path, wall_s: float, figu
         md += [_inner_md(rows), ""]
     if figures:
         made = _figures(paper_rows + cold_rows, traces, out, 1.0 / rate_hz) if paper_rows else []
-        made += _method_figures(rows, out, is_main)
+        made += _method_figures(rows, out, is_main, records_dir)
         if keep_figures:   # --update: the figures of the runs it kept (no traces in summary.json) stay
             made = _listed_figures(out / "tables.md", made + sorted(p for p in out.glob("fig*.png") if p not in made))
         md += ["### Figures", ""] + [f"![{p.stem}]({p.name})" for p in made]
@@ -428,7 +428,7 @@ def _listed_figures(tables_md: Path, figures: list[Path]) -> list[Path]:
     return sorted(figures, key=lambda p: (order[p] < 0, order[p]))
 
 
-def _method_figures(rows, out: Path, is_main) -> list[Path]:
+def _method_figures(rows, out: Path, is_main, records_dir: str | None = None) -> list[Path]:
     from controller.accuracy import figures as AF
     by = {m: [r for r in rows if is_main(r, m)] for m in ("paper", "comp", "iter")}
     made = []
@@ -436,6 +436,17 @@ def _method_figures(rows, out: Path, is_main) -> list[Path]:
         made.append(AF.error_by_mass({m: v for m, v in by.items() if v}, out / "fig_accuracy_nrms_by_mass.png"))
     if by["iter"]:
         made.append(AF.error_vs_iteration(by["iter"], out / "fig_accuracy_error_vs_iteration.png"))
+    dmg = [r for r in rows if r.get("method") == "comp" and r.get("plant", "committed") == "committed"
+           and r.get("inner", "paper") == "paper" and (r.get("damage") or r.get("adaptive"))]
+    if any(r.get("damage") for r in dmg):
+        from controller.accuracy.methods import damage_trace
+        # One record's time history: NAcc1's (the README's example) where it was run.
+        first = next((r for r in dmg if r["record"] == "nacc1"), dmg[0])
+        fixed = [r for r in rows if r.get("method") == "comp" and r["record"] in {x["record"] for x in dmg}
+                 and r["mass_kg"] == first["mass_kg"] and not r.get("adaptive") and r.get("plant", "committed")
+                 == "committed" and r.get("inner", "paper") == "paper"]
+        trace = damage_trace(first["record"], first["scale"], first["mass_kg"], records_dir)
+        made.append(AF.damage(dmg + [r for r in fixed if r not in dmg], trace, out / "fig_accuracy_damage.png"))
     return made
 
 

@@ -103,6 +103,23 @@ class RigSpecimen:
 
 
 @dataclass(frozen=True, slots=True)
+class RigActuator:
+    """The nominal linear model of valve and actuator (data sheets; Eqs. 1-4 linearised).
+
+    Optional: only the specimen-tracking feedforward (``controller.accuracy.tracking``) reads
+    it, to predict how the closed loop's response moves when the specimen changes.
+    """
+
+    flow_gain_m3_s_v: float        # k_q: no-load flow per command volt
+    valve_natural_freq_hz: float   # omega_q / 2 pi of the valve's second-order lag
+    valve_damping_ratio: float     # zeta_q
+    valve_delay_s: float           # the valve's transport delay tau
+    bulk_modulus_pa: float         # beta of the oil
+    chamber_volume_m3: float       # V_a, both chambers
+    leakage_m3_s_pa: float         # K_c + C_tc: the flow lost per pascal of load pressure
+
+
+@dataclass(frozen=True, slots=True)
 class Rig:
     """One table's nominal description; ``origin`` is the file it came from."""
 
@@ -112,10 +129,12 @@ class Rig:
     sensors: RigSensors
     specimen: RigSpecimen
     origin: str = "<dict>"
+    actuator: RigActuator | None = None
 
 
 _SECTIONS: dict[str, type] = {"table": RigTable, "hydraulics": RigHydraulics, "valve": RigValve,
-                              "sensors": RigSensors, "specimen": RigSpecimen}
+                              "sensors": RigSensors, "specimen": RigSpecimen, "actuator": RigActuator}
+_OPTIONAL_SECTIONS = frozenset({"actuator"})
 # May be zero: a table without a centring spring, a sensor without zero offset, vendor ID 0
 # (unregistered).  Offsets may also be negative.  Every other number must be > 0.
 _MAY_BE_ZERO = frozenset({"centring_stiffness_n_m", "vendor_id", "lvdt_offset_v",
@@ -127,8 +146,9 @@ def parse_rig(data: Mapping[str, Any], origin: str = "<dict>") -> Rig:
     """Validate a parsed rig TOML mapping into a :class:`Rig`; errors name the file and key."""
     from plant_sim.params import parse_valued_sections  # the shared validator, not the plant's values
 
-    built = parse_valued_sections(data, _SECTIONS, origin, may_be_zero=_MAY_BE_ZERO,
-                                  may_be_negative=_MAY_BE_NEGATIVE, error=RigError)
+    built = parse_valued_sections(data, _SECTIONS, origin, may_be_zero=_MAY_BE_ZERO | {"valve_delay_s"},
+                                  may_be_negative=_MAY_BE_NEGATIVE, optional_sections=_OPTIONAL_SECTIONS,
+                                  error=RigError)
     rig = Rig(**built, origin=origin)
     _cross_checks(rig)
     return rig
@@ -176,5 +196,5 @@ def resolve_rig_path(path: str, config_origin: str | None = None) -> Path | None
     return p
 
 
-__all__ = ["DEFAULT_RIG_PATH", "Rig", "RigError", "RigHydraulics", "RigSensors", "RigSpecimen",
+__all__ = ["DEFAULT_RIG_PATH", "Rig", "RigActuator", "RigError", "RigHydraulics", "RigSensors", "RigSpecimen",
            "RigTable", "RigValve", "default_rig", "load_rig", "parse_rig", "resolve_rig_path"]

@@ -92,8 +92,12 @@ def _robustness(rows: list[dict], controller: str) -> dict:
                          "adaptive_damaged_median_pct": med(True, True)}
         d = out["damage"]
         d["adaptive_ratio_to_undamaged"] = d["adaptive_damaged_median_pct"] / undamaged
+        d["adaptive_ratio_to_own_undamaged"] = d["adaptive_damaged_median_pct"] / d["adaptive_undamaged_median_pct"]
         d["fixed_ratio_to_undamaged"] = d["fixed_damaged_median_pct"] / undamaged
-        d["adaptive_within_1_3x"] = d["adaptive_ratio_to_undamaged"] <= DAMAGE_RATIO
+        # "Within 1.3x of its undamaged figure": held against the adaptive run's own undamaged
+        # figure and against the fixed inverse's, whichever is the stricter.
+        d["adaptive_within_1_3x"] = max(d["adaptive_ratio_to_undamaged"],
+                                        d["adaptive_ratio_to_own_undamaged"]) <= DAMAGE_RATIO
     return out
 
 
@@ -134,6 +138,7 @@ def accuracy_md(acc: dict) -> str:
         lines.append(f"- damage (k_s -40 % at half the record, {d['masses_kg']} kg), median NRMS: fixed inverse "
                      f"{d['fixed_undamaged_median_pct']:.3f} % undamaged, {d['fixed_damaged_median_pct']:.3f} % damaged "
                      f"({d['fixed_ratio_to_undamaged']:.2f}x); adaptive {d['adaptive_undamaged_median_pct']:.3f} % / "
-                     f"{d['adaptive_damaged_median_pct']:.3f} % ({d['adaptive_ratio_to_undamaged']:.2f}x of the fixed "
-                     f"undamaged figure): within 1.3x **{d['adaptive_within_1_3x']}**")
+                     f"{d['adaptive_damaged_median_pct']:.3f} % ({d['adaptive_ratio_to_own_undamaged']:.2f}x of its own "
+                     f"undamaged figure, {d['adaptive_ratio_to_undamaged']:.2f}x of the fixed inverse's): within 1.3x "
+                     f"**{d['adaptive_within_1_3x']}**")
     return "\n".join(lines)

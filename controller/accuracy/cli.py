@@ -57,6 +57,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         p.add_argument("--frf", type=Path, default=None,
                        help="frequency-response file from `shaketable identify` (offline or --service; "
                             "default: identify first, on the service with --service)")
+        p.add_argument("--identify-rms", type=float, default=None,
+                       help="without --frf: noise level [m/s^2 RMS] of the identification run first (default: params.toml)")
+        p.add_argument("--identify-duration", type=float, default=None,
+                       help="without --frf: noise duration [s] of the identification run first, offline or on "
+                            "the service (default: params.toml, 400 s)")
         p.add_argument("--iterations", type=int, default=None, help="number of iterations (default: params.toml)")
         p.add_argument("--alpha", type=float, default=None, help="iteration gain (default: params.toml, 0.7)")
         p.add_argument("--iteration-scale", type=float, default=1.0,
@@ -176,9 +181,17 @@ def _iterate(args) -> int:
                                                                      ("alpha", args.alpha)) if v is not None})
     if not 0 < it.alpha <= 1 or it.iterations < 0:
         raise ValueError("--alpha must be in (0, 1] and --iterations >= 0")
+    ident_changes = {k: v for k, v in (("rms_m_s2", args.identify_rms), ("duration_s", args.identify_duration))
+                     if v is not None}
+    if any(not v > 0 for v in ident_changes.values()):
+        raise ValueError("--identify-rms and --identify-duration must be > 0")
+    if ident_changes and args.frf is not None:
+        raise ValueError("--identify-rms and --identify-duration set the identification iterate runs first; "
+                         "--frf names a response already measured")
+    id_params = params.with_changes(identification=ident_changes) if ident_changes else params
     motion = prepare(resolve(args.record, args.records_dir), args.rate_hz, scale=args.scale)
     if args.service is not None and args.frf is None:
-        frf, _, _ = _identify_on_service(args, params.identification)
+        frf, _, _ = _identify_on_service(args, id_params.identification)
         save_frf(frf, args.out / "frf.h5")
         print(f"identified on the service: |H| {frf.gain_at(1.0):.2f} at 1 Hz, {frf.gain_at(5.0):.2f} at 5 Hz; "
               f"wrote {args.out}/frf.h5", flush=True)
@@ -189,7 +202,7 @@ def _iterate(args) -> int:
         check_frf(frf, rate_hz=args.rate_hz, rig=rig, specimen_mass_kg=args.mass,
                   controller=args.controller, origin=str(args.frf))
     else:
-        frf = identify_specimen(args.controller, args.mass, args.plant, args.inner, args.rate_hz, params)
+        frf = identify_specimen(args.controller, args.mass, args.plant, args.inner, args.rate_hz, id_params)
     rig = frf.provenance.get("rig", f"sim:{args.plant}") if args.service else f"sim:{args.plant}"
     case = _case(args, motion.name, "iter")
     ctrl = build_case_controller(case)

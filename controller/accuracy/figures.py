@@ -102,3 +102,54 @@ def ablation(medians: Mapping[str, Mapping[str, Mapping[str, float]]], path: Pat
     ax.grid(True, lw=0.3)
     ax.legend(fontsize=7, ncol=2)
     return _save(fig, path)
+
+
+def damage(rows: Sequence[dict], trace: Mapping[str, object] | None, path: Path) -> Path:
+    """The damage case: NRMS per record of the fixed inverse and the specimen-tracking
+    feedforward, undamaged and damaged (top); one record's tracking error and specimen
+    estimate through the damage (bottom, from ``trace``: t_s, desired, the two accelerations,
+    the estimate's retune log and the damage time)."""
+    fig, ax = plt.subplots(2, 1, figsize=(10, 8))
+    recs = sorted({r["record"] for r in rows}, key=lambda r: [x["record"] for x in rows].index(r))
+    cases = [(False, False, "fixed inverse, undamaged", "tab:green", 0.35),
+             (False, True, "fixed inverse, damaged", "tab:green", 1.0),
+             (True, False, "tracking, undamaged", "tab:purple", 0.35),
+             (True, True, "tracking, damaged", "tab:purple", 1.0)]
+    width = 0.2
+    for i, (adaptive, dmg, label, color, alpha) in enumerate(cases):
+        vals = [next((r["nrms_time_pct"] for r in rows if r["record"] == rec
+                      and bool(r.get("adaptive")) == adaptive and bool(r.get("damage")) == dmg), np.nan)
+                for rec in recs]
+        ax[0].bar(np.arange(len(recs)) + (i - 1.5) * width, vals, width, color=color, alpha=alpha, label=label)
+    ax[0].set_xticks(range(len(recs)), recs, rotation=20, ha="right")
+    ax[0].set_ylabel("time-domain NRMS [%]")
+    ax[0].set_title("specimen stiffness -40 % halfway through the record, 7.5 t, single pass (comp)")
+    ax[0].grid(True, axis="y", lw=0.3)
+    ax[0].legend(fontsize=8, ncol=2)
+    if trace is not None:
+        t = np.asarray(trace["t_s"])
+        win = 250
+
+        def rolling_rms(x):
+            return np.sqrt(np.convolve(np.asarray(x) ** 2, np.ones(win) / win, mode="same"))
+
+        d = np.asarray(trace["desired_m_s2"])
+        for key, label, color in (("fixed_m_s2", "fixed inverse", "tab:green"),
+                                  ("tracking_m_s2", "specimen tracking", "tab:purple")):
+            ax[1].plot(t, rolling_rms(d - np.asarray(trace[key])), color=color, lw=1.0, label=f"{label}: error")
+        ax[1].axvline(trace["damage_s"], color="k", ls="--", lw=0.8, label="damage")
+        ax[1].set_xlabel("time [s]")
+        ax[1].set_ylabel("error, 0.25 s moving RMS [m/s²]")
+        ax[1].set_title(f"{trace['record']}: tracking error, and the specimen frequency the estimator follows")
+        ax[1].grid(True, lw=0.3)
+        tw = ax[1].twinx()
+        log = np.asarray(trace["theta_log"], dtype=float).reshape(-1, 3)
+        f_est = np.sqrt(log[:, 2]) / (2.0 * np.pi)
+        tw.step(np.concatenate([[0.0], log[:, 0], [t[-1]]]),
+                np.concatenate([[trace["f0_hz"]], f_est, [f_est[-1] if f_est.size else trace["f0_hz"]]]),
+                where="post", color="tab:orange", lw=1.2, label="specimen frequency used [Hz]")
+        tw.set_ylabel("specimen frequency used [Hz]", color="tab:orange")
+        h1, l1 = ax[1].get_legend_handles_labels()
+        h2, l2 = tw.get_legend_handles_labels()
+        ax[1].legend(h1 + h2, l1 + l2, fontsize=8, loc="upper left")
+    return _save(fig, path)

@@ -6,8 +6,8 @@ returns its summary row, so any executor can map it.  Per case, as a lab would d
 1. identify the closed loop with the case's own specimen mounted, on the case's plant
    variant (:mod:`controller.accuracy.identify`), with a fresh sensor-noise seed;
 2. ``comp``: play the regularised-inverse drive once (:mod:`controller.accuracy.inverse`),
-   or, with ``Case.adaptive``, the same drive corrected online by the adaptive feedforward
-   (:mod:`controller.accuracy.adaptive`); the valve command passes the flow linearisation
+   or, with ``Case.adaptive``, the same drive corrected online for a changing specimen
+   (:mod:`controller.accuracy.tracking`); the valve command passes the flow linearisation
    (:mod:`controller.accuracy.flowlin`), in the identification run as in the test, and its
    load-pressure forecast comes from that identification;
    ``iter``: iterate the drive (:mod:`controller.accuracy.iterate`), each run with a fresh
@@ -114,10 +114,13 @@ def identify_specimen(controller: str, mass_kg: float, plant: str, inner: str, r
 
 @lru_cache(maxsize=16)
 def identify_setup(controller: str, mass_kg: float, plant: str, inner: str, rate_hz: float,
-                   params: AccuracyParams, flow_lin: bool) -> tuple[FrequencyResponse, FrequencyResponse]:
+                   params: AccuracyParams, flow_lin: bool
+                   ) -> tuple[FrequencyResponse, FrequencyResponse, np.ndarray | None]:
     """:func:`identify_specimen`, optionally with the flow linearisation in the command path
     (then its own seed, ``<set-up>:flowlin``); returns the responses from the drive to the
-    table acceleration and to the load pressure, both from the one characterisation run."""
+    table acceleration and to the load pressure, both from the one characterisation run, and
+    the specimen fitted to that run (:func:`controller.accuracy.specimen_estimate.fit_specimen`,
+    for comp's adaptive feedforward; None on the bare table and without ``flow_lin``)."""
     from controller.campaign import Case
     case = Case("identify", mass_kg, controller, rate_hz=rate_hz, plant=plant, inner=inner)
     ctrl = build_case_controller(case)
@@ -127,7 +130,77 @@ def identify_setup(controller: str, mass_kg: float, plant: str, inner: str, rate
             "flow_linearised": flow_lin}
     frf, res = identify(flow_linearised(ctrl, params) if flow_lin else ctrl, make_driver(case, seed),
                         params.identification, rate_hz, prov)
-    return frf, pressure_response(res, params.identification, rate_hz, frf.provenance)
+    theta0 = specimen_of_run(ctrl, mass_kg, res, rate_hz, params) if flow_lin else None
+    return frf, pressure_response(res, params.identification, rate_hz, frf.provenance), theta0
+
+
+def loop_model(ctrl, mass_kg: float):
+    """The two-port model (:mod:`controller.accuracy.loop_model`) of ``ctrl`` on the shipped rig."""
+    from controller.accuracy.loop_model import LoopModel
+    from drivers.rig import default_rig
+    return LoopModel.from_rig(default_rig(), ctrl.tvc_gains, mass_kg, ctrl.dt_s)
+
+
+def specimen_of_run(ctrl, mass_kg: float, res: RunResult, rate_hz: float, params: AccuracyParams):
+    """theta of the specimen fitted to the run ``res`` of ``ctrl`` (None on the bare table)."""
+    from controller.accuracy.specimen_estimate import fit_specimen
+    from controller.accuracy.tracking import estimator_settings
+    if mass_kg <= 0.0:
+        return None
+    return fit_specimen(loop_model(ctrl, mass_kg), res.disp_m, res.acc_m_s2, res.dp_pa, rate_hz,
+                        estimator_settings(params.tracking))
+
+
+def adaptive_controller(ctrl, case, frf: FrequencyResponse, theta0, params: AccuracyParams):
+    """``ctrl`` behind the specimen-tracking feedforward (:mod:`controller.accuracy.tracking`),
+    starting from the inverse of ``frf`` and the specimen ``theta0`` fitted to its
+    identification run (its drive is then computed online from the desired motion)."""
+    from controller.accuracy.tracking import SpecimenTrackingFeedforward
+    if theta0 is None:
+        raise ValueError("the specimen-tracking feedforward needs a specimen on the table (mass > 0 kg)")
+    return SpecimenTrackingFeedforward(ctrl, frf, params.inverse, params.tracking,
+                                       loop_model(ctrl, case.mass_kg), theta0)
+
+
+def play_comp(case, desired: np.ndarray, params: AccuracyParams):
+    """One comp run of ``case``: (result, the controller before the flow linearisation, seed).
+
+    The fixed inverse's drive, or with ``case.adaptive`` the specimen-tracking feedforward
+    started from the same drive; both behind the flow linearisation with the identified
+    load-pressure forecast."""
+    frf, dp_frf, theta0 = identify_setup(case.controller, case.mass_kg, case.plant, case.inner,
+                                         case.rate_hz, params, True)
+    ctrl = build_case_controller(case)
+    label = "comp" + ("-adaptive" if case.adaptive else "") + ("-damage" if case.damage else "")
+    seed = run_seed(case.record, case.mass_kg, label, "run")
+    drive = compensate(desired, frf, params.inverse)
+    forecast = pressure_forecast(drive, dp_frf, params.inverse)
+    if case.adaptive:
+        # Its drive starts from this same inverse drive, so the forecast holds for it too.
+        ctrl = adaptive_controller(ctrl, case, frf, theta0, params)
+        drive = desired
+    res = play(flow_linearised(ctrl, params, forecast), drive, make_driver(case, seed), case.damage)
+    return res, ctrl, seed
+
+
+def damage_trace(record: str, scale: float, mass_kg: float, records_dir: str | None = None,
+                 params: AccuracyParams | None = None) -> dict:
+    """The time histories behind :func:`controller.accuracy.figures.damage`: the campaign's
+    damaged comp run of ``record``, with the fixed inverse and with specimen tracking."""
+    from controller.campaign import Case, _prepared
+    params = params or load_accuracy_params()
+    desired = np.asarray(_prepared(record, scale, 1000.0, records_dir).acc_m_s2)
+    out: dict = {"record": record, "desired_m_s2": desired, "t_s": np.arange(desired.size) / 1000.0,
+                 "damage_s": (desired.size // 2) / 1000.0}
+    for adaptive, key in ((False, "fixed_m_s2"), (True, "tracking_m_s2")):
+        case = Case(record, mass_kg, "mrac+tvc", scale, method="comp", adaptive=adaptive, damage=True,
+                    records_dir=records_dir)
+        res, ctrl, _ = play_comp(case, desired, params)
+        out[key] = res.acc_m_s2[:desired.size]
+        if adaptive:
+            out["theta_log"] = ctrl.theta_log
+            out["f0_hz"] = float(np.sqrt(ctrl.estimator.theta0[1]) / (2.0 * np.pi))
+    return out
 
 
 def run_method(case, motion=None, params: AccuracyParams | None = None) -> dict:
@@ -140,25 +213,15 @@ def run_method(case, motion=None, params: AccuracyParams | None = None) -> dict:
     if motion is None:
         motion = _prepared(case.record, case.scale, case.rate_hz, case.records_dir)
     desired = np.asarray(motion.acc_m_s2)
-    if case.method == "comp":
-        frf, dp_frf = identify_setup(case.controller, case.mass_kg, case.plant, case.inner, case.rate_hz,
-                                     params, True)
-    else:
-        frf = identify_case(case, params)
-    ctrl = build_case_controller(case)
     label = case.method + ("-adaptive" if case.adaptive else "") + ("-damage" if case.damage else "")
     extra: dict = {}
     if case.method == "comp":
-        seed = run_seed(case.record, case.mass_kg, label, "run")
-        drive = compensate(desired, frf, params.inverse)
-        forecast = pressure_forecast(drive, dp_frf, params.inverse)
-        if case.adaptive:
-            from controller.accuracy.adaptive import AdaptiveFeedforward
-            # Its drive starts from this same inverse drive, so the forecast holds for it too.
-            ctrl = AdaptiveFeedforward(ctrl, frf, params.inverse, params.adaptive)
-            drive = desired
-        res = play(flow_linearised(ctrl, params, forecast), drive, make_driver(case, seed), case.damage)
+        res, ctrl, seed = play_comp(case, desired, params)
+        frf = ctrl.frf if case.adaptive else identify_setup(case.controller, case.mass_kg, case.plant,
+                                                            case.inner, case.rate_hz, params, True)[0]
     elif case.method == "iter":
+        frf = identify_case(case, params)
+        ctrl = build_case_controller(case)
         runs: dict[int, RunResult] = {}
 
         def run_drive(drive, k):

@@ -46,12 +46,27 @@ class IterationParams:
 
 
 @dataclass(frozen=True, slots=True)
-class AdaptiveParams:
+class TrackingParams:
+    highpass_hz: float
+    lowpass_hz: float
+    memory_s: float
+    min_rms_m_s2: float
+    freq_ratio_min: float
+    freq_ratio_max: float
+    damping_min: float
+    damping_max: float
+    detect_window_s: float
+    detect_ratio: float
+    detect_min_rms_m_s2: float
+    detect_floor_m_s2: float
+    detect_holdoff_s: float
+    reset_covariance: float
+    start_covariance: float
+    settle_covariance: float
+    update_s: float
+    retune_tolerance: float
     taps: int
-    lookahead: int
-    step_size: float
-    f_lo_hz: float
-    f_hi_hz: float
+    ahead: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,7 +85,7 @@ class AccuracyParams:
     identification: IdentifyParams
     inverse: InverseParams
     iteration: IterationParams
-    adaptive: AdaptiveParams
+    tracking: TrackingParams
     inner_retune: InnerRetune
     flow_linearisation: FlowLinearisation
 
@@ -80,7 +95,7 @@ class AccuracyParams:
 
 
 _SECTIONS = {"identification": IdentifyParams, "inverse": InverseParams, "iteration": IterationParams,
-             "adaptive": AdaptiveParams, "inner_retune": InnerRetune,
+             "tracking": TrackingParams, "inner_retune": InnerRetune,
              "flow_linearisation": FlowLinearisation}
 
 
@@ -95,6 +110,12 @@ def load_accuracy_params(path: str | Path | None = None) -> AccuracyParams:
         raise ParamsError(f"{p}: iteration.alpha must be in (0, 1], got {out.iteration.alpha}")
     if not 0.0 < out.flow_linearisation.min_root <= 1.0:
         raise ParamsError(f"{p}: flow_linearisation.min_root must be in (0, 1]")
-    if out.adaptive.lookahead >= out.adaptive.taps:
-        raise ParamsError(f"{p}: adaptive.lookahead must be below adaptive.taps")
+    t = out.tracking
+    if t.ahead >= t.taps:
+        raise ParamsError(f"{p}: tracking.ahead must be below tracking.taps")
+    if not (t.freq_ratio_min < 1.0 < t.freq_ratio_max and t.damping_min < t.damping_max):
+        raise ParamsError(f"{p}: tracking bounds must bracket the identified specimen "
+                          f"(freq_ratio_min < 1 < freq_ratio_max, damping_min < damping_max)")
+    if not t.highpass_hz < t.lowpass_hz:
+        raise ParamsError(f"{p}: tracking.highpass_hz must be below lowpass_hz")
     return out

@@ -65,3 +65,30 @@ def test_iterate_cli_refuses_an_frf_of_another_rate_in_one_line(tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert rc == 2
     assert err.count("\n") == 0 and "2000 Hz" in err and "1000 Hz" in err
+
+
+def test_iterate_identifies_first_with_the_settings_asked(tmp_path, capsys, monkeypatch):
+    import controller.accuracy.methods as methods
+    seen = []
+    real = methods.identify_specimen
+
+    def spy(controller, mass_kg, plant, inner, rate_hz, params):
+        seen.append((params.identification.duration_s, params.identification.rms_m_s2))
+        return real(controller, mass_kg, plant, inner, rate_hz, params)
+
+    monkeypatch.setattr(methods, "identify_specimen", spy)
+    rc = main(["iterate", "--record", "default", "--iterations", "0", "--identify-duration", "100",
+               "--identify-rms", "0.2", "--out", str(tmp_path / "o")])
+    assert rc == 0, capsys.readouterr().err
+    assert "iteration 0" in capsys.readouterr().out
+    assert seen == [(100.0, 0.2)]
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--identify-duration", "0"], "--identify-rms and --identify-duration must be > 0"),
+    (["--identify-rms", "0.2", "--frf", "x.h5"], "--frf names a response already measured"),
+])
+def test_iterate_identification_options_are_checked_in_one_line(tmp_path, capsys, argv, words):
+    rc = main(["iterate", "--record", "default", "--out", str(tmp_path / "o"), *argv])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.count("\n") == 0 and words in err
