@@ -30,7 +30,13 @@ def server():
 
 def master(url: str, **kw) -> CanOpenDriver:
     kw.setdefault("lockstep", True)
-    return CanOpenDriver(interface="remote", channel=url, heartbeat_period_ms=25, heartbeat_timeout_ms=300, **kw)
+    kw.setdefault("heartbeat_timeout_ms", 300)
+    return CanOpenDriver(interface="remote", channel=url, heartbeat_period_ms=25, **kw)
+
+
+#: For the tests of determinism, not of heartbeats: heartbeats run on the wall clock even in
+#: lockstep, and a loaded machine has delayed one past 300 ms (a spurious "silent node").
+ROOMY_HB = {"heartbeat_timeout_ms": 2000}
 
 
 def script(n: int) -> list[float]:
@@ -64,8 +70,8 @@ def test_lockstep_over_can_is_bit_identical_to_in_process(server):
     cmds = script(1500)
     ref = run(InProcessDriver(seed=42, specimen_mass_kg=500.0), cmds)
     with HilProcess(server.url, seed=42, args=("--specimen-mass-kg", 500.0)) as sim:
-        got = run(master(server.url), cmds)
-        again = run(master(server.url), cmds)   # a second session on the same simulator process
+        got = run(master(server.url, **ROOMY_HB), cmds)
+        again = run(master(server.url, **ROOMY_HB), cmds)   # a second session on the same simulator process
     assert len(got) == len(ref) == 1500
     assert got == ref            # exact float equality, sample by sample
     assert again == ref          # NMT start restarts the plant and its noise stream
@@ -85,7 +91,7 @@ def test_scheduled_stiffness_drop_changes_the_response_from_that_sync(server, tm
     cmds = script(900)
     ref = run(InProcessDriver(seed=5, specimen_mass_kg=2000.0), cmds)
     with HilProcess(server.url, seed=5, config=cfg) as sim:
-        got = run(master(server.url), cmds)
+        got = run(master(server.url, **ROOMY_HB), cmds)
     assert got[:400] == ref[:400]       # identical until the damage ...
     assert got[401:] != ref[401:]       # ... and different after it
     assert all(g[4] == Valid.ALL for g in got)

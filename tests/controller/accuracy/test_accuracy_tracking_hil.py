@@ -40,8 +40,10 @@ def server():
 
 
 def master(url: str) -> CanOpenDriver:
+    # A roomy heartbeat timeout: these tests are about the controller, and heartbeats run on
+    # the wall clock even in lockstep, which a loaded machine can delay.
     return CanOpenDriver(interface="remote", channel=url, lockstep=True, heartbeat_period_ms=25,
-                         heartbeat_timeout_ms=300)
+                         heartbeat_timeout_ms=2000)
 
 
 def desired() -> np.ndarray:
