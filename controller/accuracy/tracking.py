@@ -26,7 +26,10 @@ The drive sample a cycle computes is the one the inner controller reads in the s
 Real-time note: ``step`` costs one estimator update and one ``n_taps`` dot product (a few
 microseconds compiled); recomputing the taps is an FFT of 2 ``n_taps`` points (about 0.5 ms
 on this machine) every ``update_s`` at most: fine offline and in lockstep, too long for one
-cycle of the live loop, where it would belong on a helper thread (not built).
+cycle of the live loop, where it would belong on a helper thread (not built).  A form
+without the recomputation (a fixed FIR of m_s / (M_0 + P_a) after two biquads, D(theta) -
+D(theta_0), retuned in place) was tried: it moves to the new correction only as its filters'
+memories turn over, and gave 1.31 % on NAcc1's damage case against 1.01 % with the swap.
 """
 
 from __future__ import annotations
