@@ -223,7 +223,11 @@ def test_a_hung_loop_in_real_time_is_caught_by_the_valves_rpdo_deadline(server):
     """The heartbeat comes from the bus's periodic task and outlives a hung loop; the valve's
     RPDO deadline monitoring (0x1400.5) is what holds the table then."""
     with HilProcess(server.url, mode="realtime", seed=8) as sim:
-        d = master(server.url, lockstep=False, rpdo_timeout_ms=150)  # roomy: a loaded machine is slow
+        # Roomy: a loaded machine is slow.  The heartbeat timeout too: the nodes' consumers run
+        # on the wall clock, and on a loaded machine the master's heartbeat task was once late by
+        # more than 300 ms during the hang, so the DIO node's heartbeat EMCY came before the
+        # valve's RPDO deadline one this test is about.
+        d = master(server.url, lockstep=False, rpdo_timeout_ms=150, **ROOMY_HB)
         net = canopen.Network(open_bus("remote", server.url))
         net.connect()
         try:
