@@ -223,26 +223,29 @@ def test_a_hung_loop_in_real_time_is_caught_by_the_valves_rpdo_deadline(server):
     """The heartbeat comes from the bus's periodic task and outlives a hung loop; the valve's
     RPDO deadline monitoring (0x1400.5) is what holds the table then."""
     with HilProcess(server.url, mode="realtime", seed=8) as sim:
-        # Roomy: a loaded machine is slow.  The heartbeat timeout too: the nodes' consumers run
-        # on the wall clock, and on a loaded machine the master's heartbeat task was once late by
-        # more than 300 ms during the hang, so the DIO node's heartbeat EMCY came before the
-        # valve's RPDO deadline one this test is about.
-        d = master(server.url, lockstep=False, rpdo_timeout_ms=150, **ROOMY_HB)
+        # Roomy, for a loaded machine: the RPDO deadline is 500 ms and the hang 1.5 s; the
+        # heartbeat timeout 2 s (the nodes' consumers run on the wall clock, and a late
+        # heartbeat task once made the DIO node's heartbeat EMCY come first).  The hang starts
+        # when the loop below stops writing, so the checks of the running valve that follow
+        # must take well under the deadline: the SDO client's node (and its EDS) is made first.
+        d = master(server.url, lockstep=False, rpdo_timeout_ms=500, **ROOMY_HB)
         net = canopen.Network(open_bus("remote", server.url))
         net.connect()
         try:
+            valve = net.add_node(1, str(P.EDS_VALVE))
             d.open()
             d.enable()
             for _ in range(200):
                 d.read(0.2)
-                d.write(0.3)
+                d.write(0.2)     # 0.09 m/s: the 0.5 s deadline adds 45 mm, far from the stroke
                 time.sleep(0.001)
-            valve = net.add_node(1, str(P.EDS_VALVE))
-            assert valve.sdo[0x6041].raw == P.ValveState.ACTIVE.status_word
+            hung_at = time.monotonic()
+            assert valve.sdo[0x6041].raw == P.ValveState.ACTIVE.status_word, \
+                f"checked {1e3 * (time.monotonic() - hung_at):.0f} ms after the last command"
             moving_um_s = valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw
-            time.sleep(1.0)                      # the loop hangs: no SYNC, no RPDO; heartbeat goes on
+            time.sleep(1.5)                      # the loop hangs: no SYNC, no RPDO; heartbeat goes on
             assert valve.sdo[0x6041].raw == P.ValveState.FAULT_HOLD.status_word
-            assert valve.sdo[0x1400][5].raw == 150
+            assert valve.sdo[0x1400][5].raw == 500
             # The fault reaction reached the physics without a SYNC: hold setpoint 0 V, table at rest.
             assert moving_um_s > 2000 and abs(valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw) < 0.02 * moving_um_s
             deadline = time.monotonic() + 2.0
