@@ -196,7 +196,7 @@ def test_realtime_mode_sync_driven(server):
     with HilProcess(server.url, mode="realtime", seed=3) as sim:
         # A loaded machine may leave a gap of tens of ms between RPDOs; this test is not about
         # the valve's RPDO deadline (the next one is), so give it room.
-        d = master(server.url, lockstep=False, rpdo_timeout_ms=500)
+        d = master(server.url, lockstep=False, rpdo_timeout_ms=500, **ROOMY_HB)
         d.open()
         try:
             d.enable()
