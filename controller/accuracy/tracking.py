@@ -58,11 +58,11 @@ def _corrected(x_pad, g, n_ahead, j):
 
 
 def estimator_settings(p: TrackingParams) -> EstimatorSettings:
+    """The estimator's part of ``params.toml [tracking]``."""
     return EstimatorSettings(p.highpass_hz, p.lowpass_hz, p.memory_s, p.min_rms_m_s2,
                              (p.freq_ratio_min, p.freq_ratio_max), (p.damping_min, p.damping_max),
                              p.detect_window_s, p.detect_ratio, p.detect_min_rms_m_s2, p.detect_floor_m_s2,
-                             p.detect_holdoff_s,
-                             p.reset_covariance, p.start_covariance, p.settle_covariance)
+                             p.detect_holdoff_s, p.reset_covariance, p.start_covariance, p.settle_covariance)
 
 
 class SpecimenTrackingFeedforward(Controller):
