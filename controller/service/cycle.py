@@ -27,14 +27,11 @@ from numba import njit
 from controller import kernel as K
 from controller.base import Controller
 from controller.controllers import TwoLoopController
-from controller.service.recorder import COL, N_BASE
-from controller.service.recording_rows import _fill_row
+from controller.service.recorder import N_BASE
+from controller.service.recording_rows import _C_HYD, _C_LATCH, _C_STATE, _C_VMODE, _R, _fill_row
 from controller.service.supervisor import _check
 
-_R = 1                                  # first row column of a ring slot (recording_rows)
-_SIG = _R + N_BASE                      # first signal column
-_C_STATE, _C_LATCH, _C_VMODE, _C_HYD = (_R + COL[n] for n in (
-    "state", "safety_latched", "valve_mode", "hydraulics_off"))
+_SIG = _R + N_BASE                      # first signal column of a ring slot
 
 
 # Not cached on disk: numba keys a cache on this file alone, so a cached copy would keep

@@ -146,7 +146,7 @@ class Dispatcher:
         if not timeout:
             return
         block = core.loop.status_block
-        serial = int(block.values[block.index["run_serial"]])
+        serial = int(block.field("run_serial"))
         if not serial or state_of(block) is not State.RUNNING:
             return
         if self.heartbeat_fired_for == serial:

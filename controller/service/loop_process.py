@@ -218,8 +218,7 @@ class LoopProcess:
 
     @property
     def hydraulics_off(self) -> bool:
-        b = self.status_block
-        return bool(b.values[b.index["hydraulics_off"]])
+        return bool(self.status_block.field("hydraulics_off"))
 
     def snapshot(self) -> dict[str, Any]:
         """The loop's snapshot (trips, health, warnings), at most SNAPSHOT_MAX_AGE_S old:
@@ -243,12 +242,14 @@ class LoopProcess:
         return snap
 
     # -- requests ---------------------------------------------------------------------------
+    def _not_running(self) -> Refused:
+        return Refused("loop_dead", f"the control loop is not running ({self.crashed})")
+
     def post(self, op: str, payload: Any = None) -> Request:
         """Send a request to the loop's mailbox; wait on the returned Request."""
-        b = self.status_block
-        req = Request(op, payload, int(b.values[b.index["cycle"]]))
+        req = Request(op, payload, int(self.status_block.field("cycle")))
         if not self.alive:
-            req.error = Refused("loop_dead", f"the control loop is not running ({self.crashed})")
+            req.error = self._not_running()
             req.done.set()
             return req
         try:
@@ -304,19 +305,19 @@ class LoopProcess:
             self.crashed = exited_with or f"loop process {self.pid} ended (exit code {code})"
         for rid in list(self._pending):
             req = self._pending.pop(rid)
-            req.error = Refused("loop_dead", f"the control loop is not running ({self.crashed})")
+            req.error = self._not_running()
             req.done.set()
         if clean:
             return
         self._emit(("event", {"event": "loop_crashed", "message": self.crashed}, 0))
         b = self.status_block
-        serial = int(b.values[b.index["run_serial"]])
+        serial = int(b.field("run_serial"))
         if serial:
             # The loop cannot end its run: close the recording with every row it published.
             self._emit(("run_closed", serial, {
                 "event": "run_ended", "end_reason": "loop_process_died",
-                "n_samples": int(b.values[b.index["run_rows"]]),
-                "t_s": float(b.values[b.index["t_s"]]), "trips": []}))
+                "n_samples": int(b.field("run_rows")),
+                "t_s": b.field("t_s"), "trips": []}))
 
 
 def fork_supported() -> bool:

@@ -82,7 +82,7 @@ def publish(block: SeqBlock, loop: Any) -> None:
 
 def state_of(block: SeqBlock) -> State:
     """The lifecycle state as last published (one aligned read: no seqlock needed)."""
-    return _STATE_OF_CODE[int(block.values[block.index["state_code"]])]
+    return _STATE_OF_CODE[int(block.field("state_code"))]
 
 
 def sample_of(fig: dict[str, float]) -> dict[str, float] | None:

@@ -46,6 +46,11 @@ class SeqBlock:
         self._seq[0] += 1
 
     # -- readers ------------------------------------------------------------------------------
+    def field(self, name: str) -> float:
+        """One field as last written: a single aligned 8-byte read, never torn, so no
+        seqlock is needed (use :meth:`read` for several fields from one write)."""
+        return float(self.values[self.index[name]])
+
     def read_consistent(self, retries: int = 1000) -> dict[str, float] | None:
         """One write's fields, or None if the writer was mid-write at every attempt."""
         seq, vals = self._seq, self.values

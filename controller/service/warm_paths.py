@@ -83,14 +83,6 @@ def warm_python_paths(supervisor: Any) -> None:
     s_state = np.zeros(K.N_S)
     K.two_loop_step(s_state, np.zeros(K.N_C), 0.0, 0.0, 0.0, 0.0)
     K.copy_signals(s_state, np.zeros(len(K.SIGNAL_INDEX)))
-    # The specimen-tracking feedforward's per-sample kernels (a wrapped controller).
-    from controller.accuracy import specimen_estimate as E
-    from controller.accuracy.tracking import _corrected
-    _corrected(np.zeros(8), np.zeros(4), 1, 0)
-    reg, th, p = np.zeros(3), np.ones(2), np.eye(2)
-    E._regressors(np.zeros((3, 2, 5)), np.zeros((3, 4)), 0.0, 0.0, np.ones(2), reg)
-    E._detect_change(reg, th, p, np.zeros(5), np.zeros(6))
-    E._rls_step(th, p, reg, 0.999, 0.0, 10.0, np.zeros(2), np.full(2, 4.0))
 
 
 __all__ = ["warm_loop", "warm_python_paths"]
