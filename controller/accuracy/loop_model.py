@@ -101,16 +101,33 @@ class LoopModel:
         return (self.dynamic_mass(f_hz, theta) - m0) / (m0 + self.actuator_admittance(f_hz))
 
 
-def correction_taps(model: LoopModel, theta0: np.ndarray, theta: np.ndarray, rate_hz: float,
-                    n_taps: int, n_ahead: int, f_lo_hz: float, f_hi_hz: float, blend_ratio: float) -> np.ndarray:
-    """FIR of K - 1 (``correction``), band-limited to f_lo..f_hi, as ``n_taps`` taps of which
-    the first ``n_ahead`` act on future samples: tap i multiplies x(j - i + n_ahead).
+class CorrectionFir:
+    """FIR of K - 1 (:meth:`LoopModel.correction`), band-limited to f_lo..f_hi, as ``n_taps``
+    taps of which the first ``n_ahead`` act on future samples: tap i multiplies
+    x(j - i + n_ahead).
 
     K - 1 is causal (its poles are the changed loop's), so almost all of it lies in the
-    causal taps; the few ahead carry the band limit's spread.
+    causal taps; the few ahead carry the band limit's spread.  Everything but the changed
+    specimen's M is computed once, here: :meth:`taps` evaluates M(theta) and one inverse FFT.
     """
-    n_fft = 2 * n_taps
-    f = np.fft.rfftfreq(n_fft, 1.0 / rate_hz)
-    k = model.correction(f, theta0, theta) * band_weight(f, f_lo_hz, f_hi_hz, blend_ratio)
-    g = np.fft.irfft(k, n_fft)
-    return np.concatenate([g[n_fft - n_ahead:], g[:n_taps - n_ahead]])
+
+    def __init__(self, model: LoopModel, theta0: np.ndarray, rate_hz: float, n_taps: int, n_ahead: int,
+                 f_lo_hz: float, f_hi_hz: float, blend_ratio: float):
+        self.model = model
+        self.n_taps, self.n_ahead = int(n_taps), int(n_ahead)
+        self._n_fft = 2 * self.n_taps
+        self._f = np.fft.rfftfreq(self._n_fft, 1.0 / rate_hz)
+        self._m0 = model.dynamic_mass(self._f, theta0)
+        self._weight = (band_weight(self._f, f_lo_hz, f_hi_hz, blend_ratio)
+                        / (self._m0 + model.actuator_admittance(self._f)))
+
+    def taps(self, theta: np.ndarray) -> np.ndarray:
+        k = (self.model.dynamic_mass(self._f, theta) - self._m0) * self._weight
+        g = np.fft.irfft(k, self._n_fft)
+        return np.concatenate([g[self._n_fft - self.n_ahead:], g[:self.n_taps - self.n_ahead]])
+
+
+def correction_taps(model: LoopModel, theta0: np.ndarray, theta: np.ndarray, rate_hz: float,
+                    n_taps: int, n_ahead: int, f_lo_hz: float, f_hi_hz: float, blend_ratio: float) -> np.ndarray:
+    """The taps of :class:`CorrectionFir` for one specimen theta."""
+    return CorrectionFir(model, theta0, rate_hz, n_taps, n_ahead, f_lo_hz, f_hi_hz, blend_ratio).taps(theta)

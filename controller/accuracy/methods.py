@@ -162,8 +162,14 @@ def adaptive_controller(ctrl, case, frf: FrequencyResponse, theta0, params: Accu
                                        loop_model(ctrl, case.mass_kg), theta0)
 
 
+def run_label(case) -> str:
+    """The method part of a run's seed label: ``comp``, ``comp-adaptive-damage``, ``iter``..."""
+    return case.method + ("-adaptive" if case.adaptive else "") + ("-damage" if case.damage else "")
+
+
 def play_comp(case, desired: np.ndarray, params: AccuracyParams):
-    """One comp run of ``case``: (result, the controller before the flow linearisation, seed).
+    """One comp run of ``case``: (result, the controller before the flow linearisation, seed,
+    the identified response the drive inverts).
 
     The fixed inverse's drive, or with ``case.adaptive`` the specimen-tracking feedforward
     started from the same drive; both behind the flow linearisation with the identified
@@ -171,8 +177,7 @@ def play_comp(case, desired: np.ndarray, params: AccuracyParams):
     frf, dp_frf, theta0 = identify_setup(case.controller, case.mass_kg, case.plant, case.inner,
                                          case.rate_hz, params, True)
     ctrl = build_case_controller(case)
-    label = "comp" + ("-adaptive" if case.adaptive else "") + ("-damage" if case.damage else "")
-    seed = run_seed(case.record, case.mass_kg, label, "run")
+    seed = run_seed(case.record, case.mass_kg, run_label(case), "run")
     drive = compensate(desired, frf, params.inverse)
     forecast = pressure_forecast(drive, dp_frf, params.inverse)
     if case.adaptive:
@@ -180,7 +185,7 @@ def play_comp(case, desired: np.ndarray, params: AccuracyParams):
         ctrl = adaptive_controller(ctrl, case, frf, theta0, params)
         drive = desired
     res = play(flow_linearised(ctrl, params, forecast), drive, make_driver(case, seed), case.damage)
-    return res, ctrl, seed
+    return res, ctrl, seed, frf
 
 
 def damage_trace(record: str, scale: float, mass_kg: float, records_dir: str | None = None,
@@ -195,7 +200,7 @@ def damage_trace(record: str, scale: float, mass_kg: float, records_dir: str | N
     for adaptive, key in ((False, "fixed_m_s2"), (True, "tracking_m_s2")):
         case = Case(record, mass_kg, "mrac+tvc", scale, method="comp", adaptive=adaptive, damage=True,
                     records_dir=records_dir)
-        res, ctrl, _ = play_comp(case, desired, params)
+        res, ctrl, _, _ = play_comp(case, desired, params)
         out[key] = res.acc_m_s2[:desired.size]
         if adaptive:
             out["theta_log"] = ctrl.theta_log
@@ -213,12 +218,10 @@ def run_method(case, motion=None, params: AccuracyParams | None = None) -> dict:
     if motion is None:
         motion = _prepared(case.record, case.scale, case.rate_hz, case.records_dir)
     desired = np.asarray(motion.acc_m_s2)
-    label = case.method + ("-adaptive" if case.adaptive else "") + ("-damage" if case.damage else "")
+    label = run_label(case)
     extra: dict = {}
     if case.method == "comp":
-        res, ctrl, seed = play_comp(case, desired, params)
-        frf = ctrl.frf if case.adaptive else identify_setup(case.controller, case.mass_kg, case.plant,
-                                                            case.inner, case.rate_hz, params, True)[0]
+        res, _, seed, frf = play_comp(case, desired, params)
     elif case.method == "iter":
         frf = identify_case(case, params)
         ctrl = build_case_controller(case)

@@ -81,14 +81,20 @@ def _regressors(coefs, states, a_s, rel_acc, scale, out):
 
 
 @numba.njit(cache=True)
-def _detect_change(reg, th, p, det, cfg):
-    """Covariance resets when the specimen no longer fits (module docstring).
+def _prior_error(reg, th):
+    """The a-priori fit error y - phi . theta of this sample (before the update)."""
+    return reg[0] - (reg[1] * th[0] + reg[2] * th[1])
+
+
+@numba.njit(cache=True)
+def _detect_change(reg, e, p, det, cfg):
+    """Covariance resets when the specimen no longer fits (module docstring); ``e`` is the
+    sample's a-priori fit error.
 
     det = [EMA of e^2, EMA of y^2, hold-off samples left, resets, second reset pending];
     cfg = [EMA weight, ratio threshold, min y^2, hold-off samples, reset covariance, e^2 floor].
     """
     y = reg[0]
-    e = y - (reg[1] * th[0] + reg[2] * th[1])
     w = cfg[0]
     det[0] += w * (e * e - det[0])
     det[1] += w * (y * y - det[1])
@@ -112,9 +118,9 @@ def _detect_change(reg, th, p, det, cfg):
 
 
 @numba.njit(cache=True)
-def _rls_step(th, p, reg, lam, min_power, p_max, lo, hi):
-    """One forgetting-factor RLS update of the scaled theta (2,) with covariance p (2, 2)."""
-    y = reg[0]
+def _rls_step(th, p, reg, e, lam, min_power, p_max, lo, hi):
+    """One forgetting-factor RLS update of the scaled theta (2,) with covariance p (2, 2);
+    ``e`` is the sample's a-priori fit error."""
     f1 = reg[1]
     f2 = reg[2]
     if f1 * f1 + f2 * f2 < min_power:
@@ -124,7 +130,6 @@ def _rls_step(th, p, reg, lam, min_power, p_max, lo, hi):
     den = lam + f1 * pf1 + f2 * pf2
     g1 = pf1 / den
     g2 = pf2 / den
-    e = y - (f1 * th[0] + f2 * th[1])
     th[0] += g1 * e
     th[1] += g2 * e
     p00 = (p[0, 0] - g1 * pf1) / lam
@@ -246,9 +251,8 @@ class SpecimenEstimator:
         return self._th * self._scale
 
     def update(self, disp_m: float, acc_m_s2: float, dp_pa: float) -> None:
-        m = self.model
-        a_s = (m.piston_area_m2 * dp_pa - m.centring_stiffness_n_m * disp_m
-               - m.table_mass_kg * acc_m_s2) / m.specimen_mass_kg
-        _regressors(self._coefs, self._states, a_s, a_s - acc_m_s2, self._scale, self._reg)
-        _detect_change(self._reg, self._th, self._p, self._det, self._det_cfg)
-        _rls_step(self._th, self._p, self._reg, self._lam, self._min_power, self._p_max, self._lo, self._hi)
+        a_s, rel = _specimen_accel(self.model, disp_m, acc_m_s2, dp_pa)
+        _regressors(self._coefs, self._states, a_s, rel, self._scale, self._reg)
+        e = _prior_error(self._reg, self._th)
+        _detect_change(self._reg, e, self._p, self._det, self._det_cfg)
+        _rls_step(self._th, self._p, self._reg, e, self._lam, self._min_power, self._p_max, self._lo, self._hi)

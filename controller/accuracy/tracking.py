@@ -24,9 +24,10 @@ The drive sample a cycle computes is the one the inner controller reads in the s
 (``j = k + preview``), so a correction reaches the valve in the cycle the estimate moved.
 
 Real-time note: ``step`` costs one estimator update and one ``n_taps`` dot product (a few
-microseconds compiled); recomputing the taps is an FFT of 2 ``n_taps`` points (about 0.5 ms
-on this machine) every ``update_s`` at most: fine offline and in lockstep, too long for one
-cycle of the live loop, where it would belong on a helper thread (not built).  A form
+microseconds compiled); recomputing the taps is M(theta) and an inverse FFT of 2 ``n_taps``
+points (about 0.1 ms on this machine, the rest of K is computed once) every ``update_s`` at
+most: fine offline and in lockstep; in the live loop it would be a 0.1 ms spike in a cycle,
+better on a helper thread (not built: the service does not run this feedforward).  A form
 without the recomputation (a fixed FIR of m_s / (M_0 + P_a) after two biquads, D(theta) -
 D(theta_0), retuned in place) was tried: it moves to the new correction only as its filters'
 memories turn over, and gave 1.31 % on NAcc1's damage case against 1.01 % with the swap.
@@ -39,7 +40,7 @@ import numpy as np
 
 from controller.accuracy.frf import FrequencyResponse
 from controller.accuracy.inverse import compensate
-from controller.accuracy.loop_model import LoopModel, correction_taps
+from controller.accuracy.loop_model import CorrectionFir, LoopModel
 from controller.accuracy.params import InverseParams, TrackingParams
 from controller.accuracy.specimen_estimate import EstimatorSettings, SpecimenEstimator
 from controller.base import Controller, ControllerError
@@ -87,6 +88,8 @@ class SpecimenTrackingFeedforward(Controller):
         self.params = params
         self.model = model
         self.estimator = SpecimenEstimator(model, theta0, 1.0 / inner.dt_s, estimator_settings(params))
+        self._fir = CorrectionFir(model, self.estimator.theta0, 1.0 / inner.dt_s, params.taps, params.ahead,
+                                  inverse.f_lo_hz, inverse.f_hi_hz, inverse.blend_ratio)
         self._g = np.zeros(params.taps)
         self._update_every = max(1, int(round(params.update_s / inner.dt_s)))
         self._theta_used = self.estimator.theta0.copy()
@@ -124,9 +127,7 @@ class SpecimenTrackingFeedforward(Controller):
         moved = np.abs(th - self._theta_used) / np.abs(self._theta_used)
         if np.max(moved) < self.params.retune_tolerance:
             return
-        p = self.params
-        self._g[:] = correction_taps(self.model, self.estimator.theta0, th, 1.0 / self.dt_s, p.taps, p.ahead,
-                                     self.inverse.f_lo_hz, self.inverse.f_hi_hz, self.inverse.blend_ratio)
+        self._g[:] = self._fir.taps(th)
         self._theta_used = th.copy()
         self.theta_log.append((self.k * self.dt_s, float(th[0]), float(th[1])))
 

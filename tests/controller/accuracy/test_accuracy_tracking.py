@@ -22,7 +22,7 @@ from controller.accuracy.params import ParamsError, load_accuracy_params
 from controller.accuracy.specimen_estimate import SpecimenEstimator, fit_specimen
 from controller.accuracy.tracking import estimator_settings
 from controller.api import build_controller
-from controller.campaign import Case, record_scales
+from controller.campaign import Case
 from drivers.rig import RigError, default_rig, parse_rig
 from plant_sim.params import load_plant_params, read_toml
 
@@ -86,18 +86,10 @@ def test_correction_fir_has_the_models_frequency_response():
 
 
 def _run_with_estimator(damage: bool):
-    """mrac+tvc with the fixed inverse on the synthetic default motion at 7.5 t, the
+    """The campaign's fixed-inverse comp run of the synthetic default motion at 7.5 t, the
     estimator fed the run's own sensor signals afterwards."""
-    (frf, dp_frf, theta0) = M.identify_setup("mrac+tvc", MASS_KG, "committed", "paper", 1000.0, PARAMS, True)
-    from controller.accuracy.flowlin import pressure_forecast
-    from controller.accuracy.inverse import compensate
-    from controller.campaign import _prepared
-    case = Case("default", MASS_KG, "mrac+tvc", 1.0, method="comp", damage=damage)
-    d = np.asarray(_prepared("default", 1.0, 1000.0, None).acc_m_s2)
-    drive = compensate(d, frf, PARAMS.inverse)
-    res = M.play(M.flow_linearised(M.build_case_controller(case), PARAMS,
-                                   pressure_forecast(drive, dp_frf, PARAMS.inverse)),
-                 drive, M.make_driver(case, 7), damage)
+    d, res, _ = _play_comp(False, damage)
+    theta0 = M.identify_setup("mrac+tvc", MASS_KG, "committed", "paper", 1000.0, PARAMS, True)[2]
     est = SpecimenEstimator(model(), theta0, 1000.0, estimator_settings(PARAMS.tracking))
     thetas, settled = [], []
     for x, a, p in zip(res.disp_m, res.acc_m_s2, res.dp_pa):
@@ -125,31 +117,24 @@ def test_estimator_holds_an_unchanged_specimen_and_follows_a_stiffness_loss():
 
 
 def _play_comp(adaptive: bool, damage: bool):
-    """The campaign's comp run of the default motion at 7.5 t (fixed or tracking feedforward)."""
-    from controller.accuracy.flowlin import pressure_forecast
-    from controller.accuracy.inverse import compensate
+    """The campaign's comp run of the default motion at 7.5 t (fixed or tracking feedforward):
+    (desired, result, the feedforward or controller)."""
     from controller.campaign import _prepared
-    frf, dp_frf, theta0 = M.identify_setup("mrac+tvc", MASS_KG, "committed", "paper", 1000.0, PARAMS, True)
     case = Case("default", MASS_KG, "mrac+tvc", 1.0, method="comp", adaptive=adaptive, damage=damage)
     d = np.asarray(_prepared("default", 1.0, 1000.0, None).acc_m_s2)
-    drive = compensate(d, frf, PARAMS.inverse)
-    ctrl = M.build_case_controller(case)
-    if adaptive:
-        ctrl = M.adaptive_controller(ctrl, case, frf, theta0, PARAMS)
-    res = M.play(M.flow_linearised(ctrl, PARAMS, pressure_forecast(drive, dp_frf, PARAMS.inverse)),
-                 d if adaptive else drive, M.make_driver(case, 11), damage)
-    return d, res.acc_m_s2[:d.size]
+    res, ctrl, _, _ = M.play_comp(case, d, PARAMS)
+    return d, res, ctrl
 
 
 def test_tracking_feedforward_keeps_the_error_after_damage_where_the_fixed_inverse_loses_it():
-    runs = {(a, dm): _play_comp(a, dm) for a in (False, True) for dm in (False, True)}
+    runs = {(a, dm): _play_comp(a, dm)[:2] for a in (False, True) for dm in (False, True)}
     d = runs[(False, False)][0]
     half = d.size // 2
     before, after = slice(500, half), slice(half + 1000, d.size)   # after: from 1 s past the damage
 
     def rms(key, window):
-        dd, acc = runs[key]
-        return float(np.sqrt(np.mean((dd[window] - acc[window]) ** 2)))
+        dd, res = runs[key]
+        return float(np.sqrt(np.mean((dd[window] - res.acc_m_s2[window]) ** 2)))
 
     # Undamaged, the tracking drive is the fixed inverse's up to the estimate's noise.
     assert rms((True, False), before) == pytest.approx(rms((False, False), before), rel=0.1)

@@ -114,5 +114,5 @@ def test_a_stiffness_drop_scheduled_in_the_simulator_is_followed_over_can(server
     assert rms(got.acc_m_s2) < 1.3 * rms(calm.acc_m_s2)
     # ... where the fixed inverse, on the same damaged simulator, is several times off.
     fixed_case = Case("default", MASS_KG, "mrac+tvc", 1.0, method="comp", damage=True)
-    fixed, _, _ = M.play_comp(fixed_case, d, PARAMS)
+    fixed = M.play_comp(fixed_case, d, PARAMS)[0]
     assert rms(fixed.acc_m_s2) > 3.0 * rms(got.acc_m_s2)
