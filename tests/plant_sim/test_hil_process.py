@@ -20,6 +20,7 @@ from drivers.canopen import protocol as P
 from drivers.canopen.master import CanOpenDriver
 from drivers.sim import InProcessDriver
 from plant_sim.hil import HilProcess
+from valve_peer import valve_node, wait_fault_hold
 
 
 @pytest.fixture(scope="module")
@@ -141,15 +142,8 @@ def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_r
             ctl.kill()
             ctl.wait(10)
             ctl.stdout.close()
-        net = canopen.Network(open_bus("remote", server.url))
-        net.connect()
-        try:
-            valve = net.add_node(1, str(P.EDS_VALVE))
-            deadline = time.monotonic() + 5.0
-            while valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_FREE_RUNNING].raw != 1:
-                assert time.monotonic() < deadline, "valve never noticed the lost controller"
-                time.sleep(0.05)
-            assert valve.sdo[0x6041].raw == P.ValveState.FAULT_HOLD.status_word
+        with valve_node(server.url) as valve:
+            wait_fault_hold(valve)
             time.sleep(0.5)   # the simulator's own clock runs the plant on, at the hold setpoint
             v1 = valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw
             d1 = valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_DISP].raw
@@ -161,8 +155,6 @@ def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_r
             # when the controller died (0.66 mm/s from 66 mm): at rest, not frozen.
             assert abs(d2 - d1) < 5000                      # < 0.5 mm in 0.3 s
             assert d1 > 10_000                              # it had moved > 1 mm under the controller
-        finally:
-            net.disconnect()
 
 
 def test_runtime_fault_injection_over_sdo(server):
@@ -229,31 +221,28 @@ def test_a_hung_loop_in_real_time_is_caught_by_the_valves_rpdo_deadline(server):
         # when the loop below stops writing, so the checks of the running valve that follow
         # must take well under the deadline: the SDO client's node (and its EDS) is made first.
         d = master(server.url, lockstep=False, rpdo_timeout_ms=500, **ROOMY_HB)
-        net = canopen.Network(open_bus("remote", server.url))
-        net.connect()
-        try:
-            valve = net.add_node(1, str(P.EDS_VALVE))
-            d.open()
-            d.enable()
-            for _ in range(200):
-                d.read(0.2)
-                d.write(0.2)     # 0.09 m/s: the 0.5 s deadline adds 45 mm, far from the stroke
-                time.sleep(0.001)
-            hung_at = time.monotonic()
-            assert valve.sdo[0x6041].raw == P.ValveState.ACTIVE.status_word, \
-                f"checked {1e3 * (time.monotonic() - hung_at):.0f} ms after the last command"
-            moving_um_s = valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw
-            time.sleep(1.5)                      # the loop hangs: no SYNC, no RPDO; heartbeat goes on
-            assert valve.sdo[0x6041].raw == P.ValveState.FAULT_HOLD.status_word
-            assert valve.sdo[0x1400][5].raw == 500
-            # The fault reaction reached the physics without a SYNC: hold setpoint 0 V, table at rest.
-            assert moving_um_s > 2000 and abs(valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw) < 0.02 * moving_um_s
-            deadline = time.monotonic() + 2.0
-            while "0x8250" not in str(d.health()["valve_fault"]):
-                assert time.monotonic() < deadline, d.health()
-                time.sleep(0.05)
-            with pytest.raises(DriverIOError, match="EMCY 0x8250"):
-                d.read(0.2)
-        finally:
-            d.close()
-            net.disconnect()
+        with valve_node(server.url) as valve:
+            try:
+                d.open()
+                d.enable()
+                for _ in range(200):
+                    d.read(0.2)
+                    d.write(0.2)     # 0.09 m/s: the 0.5 s deadline adds 45 mm, far from the stroke
+                    time.sleep(0.001)
+                hung_at = time.monotonic()
+                assert valve.sdo[0x6041].raw == P.ValveState.ACTIVE.status_word, \
+                    f"checked {1e3 * (time.monotonic() - hung_at):.0f} ms after the last command"
+                moving_um_s = valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw
+                time.sleep(1.5)                      # the loop hangs: no SYNC, no RPDO; heartbeat goes on
+                assert valve.sdo[0x6041].raw == P.ValveState.FAULT_HOLD.status_word
+                assert valve.sdo[0x1400][5].raw == 500
+                # The fault reaction reached the physics without a SYNC: hold setpoint 0 V, table at rest.
+                assert moving_um_s > 2000 and abs(valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw) < 0.02 * moving_um_s
+                deadline = time.monotonic() + 2.0
+                while "0x8250" not in str(d.health()["valve_fault"]):
+                    assert time.monotonic() < deadline, d.health()
+                    time.sleep(0.05)
+                with pytest.raises(DriverIOError, match="EMCY 0x8250"):
+                    d.read(0.2)
+            finally:
+                d.close()

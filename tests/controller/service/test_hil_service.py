@@ -22,16 +22,16 @@ import sys
 import textwrap
 import time
 
-import canopen
 import numpy as np
 import pytest
 
 from controller.metrics import nrms_time_pct
 from controller.service.client import OperatorClient
 from controller.service.recorder import read_recording
-from drivers.can_transport import RemoteBusServerProcess, open_bus
+from drivers.can_transport import RemoteBusServerProcess
 from drivers.canopen import protocol as P
 from plant_sim.hil import HilProcess
+from valve_peer import assert_at_rest, valve_node, wait_fault_hold
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -215,16 +215,9 @@ def test_killing_the_service_mid_run_lets_its_loop_process_stop_the_table_in_ord
     with HilProcess(bus_server.url, seed=7):
         loop_pid = _kill_mid_run(bus_server, tmp_path, kill_loop_too=False)
         assert _gone(loop_pid, 10.0), "the loop process outlived its service"
-        net = canopen.Network(open_bus("remote", bus_server.url))
-        net.connect()
-        try:
-            valve = net.add_node(1, str(P.EDS_VALVE))
+        with valve_node(bus_server.url) as valve:
             assert valve.sdo[0x6041].raw != P.ValveState.ACTIVE.status_word
-            time.sleep(1.0)
-            vel = [valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw for _ in range(5)]
-            assert max(abs(v) for v in vel) < 2000        # < 2 mm/s: the table is at rest
-        finally:
-            net.disconnect()
+            assert_at_rest(valve)
 
 
 def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_rest(bus_server, tmp_path):
@@ -232,20 +225,9 @@ def test_killing_the_controller_mid_run_holds_the_valve_and_the_table_comes_to_r
     # (CiA 301) notices and takes the fault reaction.
     with HilProcess(bus_server.url, seed=6) as sim:
         _kill_mid_run(bus_server, tmp_path, kill_loop_too=True)
-        net = canopen.Network(open_bus("remote", bus_server.url))
-        net.connect()
-        try:
-            valve = net.add_node(1, str(P.EDS_VALVE))
-            deadline = time.monotonic() + 5.0
-            while valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_FREE_RUNNING].raw != 1:
-                assert time.monotonic() < deadline, "the valve never noticed the lost controller"
-                time.sleep(0.05)
-            assert valve.sdo[0x6041].raw == P.ValveState.FAULT_HOLD.status_word   # fault reaction: hold
-            time.sleep(1.0)
-            vel = [valve.sdo[P.OD_TRUTH][P.TRUTH_SUB_VEL].raw for _ in range(5)]
-            assert max(abs(v) for v in vel) < 2000        # < 2 mm/s: the table is at rest
-        finally:
-            net.disconnect()
+        with valve_node(bus_server.url) as valve:
+            wait_fault_hold(valve)
+            assert_at_rest(valve)
 
 
 def test_a_node_missing_at_start_up_is_named_and_the_service_stays_idle(bus_server, service):
